@@ -1,0 +1,131 @@
+"""World-model speed and memory: training updates/s at Table 5.1's size and imagination steps/s.
+
+Prints one JSON object per measurement. Compilation is timed separately from steady state. Data are synthetic
+episodes kept on the device and sampled inside the step, as `worldmodel train` does when the dataset fits.
+
+    python benchmarks/worldmodel.py --models rssm tssm --steps 20
+    python benchmarks/worldmodel.py --models tssm --imagine-only --candidates 5000 --horizon 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from worldmodel import data as wdata  # noqa: E402
+from worldmodel import parallel  # noqa: E402
+from worldmodel.config import load_config  # noqa: E402
+from worldmodel.models import build_model  # noqa: E402
+from worldmodel.synthetic import episodes  # noqa: E402
+from worldmodel.train import init_state, make_step, step_key  # noqa: E402
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "worldmodel"
+
+
+def _device():
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '?')} x{jax.device_count()}"
+
+
+def _peak_bytes():
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def _block(tree):
+    jax.tree.map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x, tree)
+
+
+def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, overrides):
+    cfg = load_config(CONFIGS / f"{name}.yaml", [f"data.batch={batch}", f"data.seq_len={seq}", *overrides])
+    mesh = parallel.make_mesh()
+    graphdef, tx, state = init_state(cfg)
+    state = parallel.replicate(state, mesh)
+    _, sampled = make_step(graphdef, tx, cfg, mesh)
+    dev = parallel.replicate_host(wdata.to_steps(episodes(n=n_episodes, T=21, size=64, seed=0),
+                                                 cfg.model.image), mesh)
+    t0 = time.perf_counter()
+    state, m = sampled(state, dev, step_key(0, 0))
+    _block(m)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for i in range(1, steps + 1):
+        state, m = sampled(state, dev, step_key(0, i))
+    _block((state.params, m))
+    dt = time.perf_counter() - t0
+    return {"bench": "train", "model": name, "device": _device(), "batch": batch, "seq_len": seq,
+            "updates_per_s": steps / dt, "s_per_update": dt / steps, "compile_s": compile_s,
+            "peak_device_bytes": _peak_bytes(), "loss": float(m["loss"]), "finite": bool(m["finite"])}
+
+
+def bench_imagine(name: str, candidates: int, horizon: int, observed: int, repeats: int, uncached: bool):
+    cfg = load_config(CONFIGS / f"{name}.yaml").model
+    model = build_model(cfg, 0)
+    eps = episodes(n=1, T=observed, size=64, seed=1)
+    b = jax.tree.map(lambda x: x.reshape((1, observed) + x.shape[1:]),
+                     wdata.to_batch(wdata.to_steps(eps, cfg.image), cfg.image))
+    _, ctx = jax.jit(lambda i, a, f: model.observe(i, a, f))(b["images"], b["actions"], b["is_first"])
+    acts = jax.random.uniform(jax.random.key(0), (candidates, horizon, 4), minval=-1, maxval=1)
+    out = []
+    variants = [("cached", jax.jit(lambda c, a: model.reward(model.imagine(c, a, None)).sum(1)))]
+    if uncached and name.startswith("tssm"):
+        imgs = jnp.broadcast_to(b["images"], (candidates,) + b["images"].shape[1:])
+        acts_obs = jnp.broadcast_to(b["actions"], (candidates,) + b["actions"].shape[1:])
+        first = jnp.broadcast_to(b["is_first"], (candidates, observed))
+        f = jax.jit(lambda a: model.reward(model.imagine_uncached(imgs, acts_obs, first, a, None)).sum(1))
+        variants.append(("uncached", lambda c, a: f(a)))
+    for label, fn in variants:
+        t0 = time.perf_counter()
+        _block(fn(ctx, acts))
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            r = fn(ctx, acts)
+        _block(r)
+        dt = (time.perf_counter() - t0) / repeats
+        out.append({"bench": "imagine", "model": name, "variant": label, "device": _device(),
+                    "candidates": candidates, "horizon": horizon, "observed": observed,
+                    "s_per_call": dt, "candidate_steps_per_s": candidates * horizon / dt,
+                    "compile_s": compile_s})
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--models", nargs="+", default=["rssm", "tssm"])
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--batch", type=int, default=50)
+    p.add_argument("--seq", type=int, default=50)
+    p.add_argument("--episodes", type=int, default=64)
+    p.add_argument("--set", action="append", default=[], help="config override for the training bench")
+    p.add_argument("--imagine-only", action="store_true")
+    p.add_argument("--train-only", action="store_true")
+    p.add_argument("--candidates", type=int, default=5000)
+    p.add_argument("--horizon", type=int, default=3)
+    p.add_argument("--observed", type=int, default=10)
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--no-uncached", action="store_true")
+    args = p.parse_args(argv)
+    for name in args.models:
+        if not args.imagine_only:
+            print(json.dumps(bench_train(name, args.steps, args.batch, args.seq, args.episodes, args.set)),
+                  flush=True)
+        if not args.train_only:
+            for rec in bench_imagine(name, args.candidates, args.horizon, args.observed, args.repeats,
+                                     not args.no_uncached):
+                print(json.dumps(rec), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=4)
+    sys.exit(main())

@@ -1,0 +1,567 @@
+"""Batched position-based cloth solver in Warp kernels.
+
+Model: particles joined by stretch/shear and bend distance constraints, solved with XPBD "small steps" (many
+substeps, one Jacobi iteration each): every substep predicts positions under gravity, gathers the constraint
+corrections of each particle from its padded neighbour table, resolves particle self-collision (``wp.HashGrid``),
+one-way collision with the gripper's finger boxes and table contact with Coulomb friction, then derives
+velocities from the position change. Many cheap substeps make stiff cloth converge far better than many
+iterations of one large step (Macklin et al. 2019, "Small Steps in Physics Simulation"), and the gather form needs
+no atomics, so a batch is bit-identical to its envs stepped alone on the CPU.
+
+All envs share one topology; env e owns particles ``[e*N, (e+1)*N)`` of flat arrays. Per-env parameters (scale,
+inverse mass, compliance, friction) are arrays of length E. For the hash grid, env e's particles are shifted by a
+per-env offset so envs never share a cell; distances are always computed in unshifted coordinates.
+
+One call of :meth:`ClothSolver.simulate` runs one primitive: control steps follow a precomputed gripper trajectory
+(finger poses interpolated linearly across substeps), particles in the jaw are attached when it closes and
+released when it opens, and once an env's primitive is over it settles until no particle is faster than
+``settle_speed`` for ``settle_steps`` control steps (at most ``max_settle_steps``); settled envs are frozen.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import warp as wp
+
+from clothwm.config import check
+from simcloth.topology import SpringTable, color_constraints, springs_rest
+
+wp.config.quiet = True
+
+ENV_SPACING = 4.0  # metres between env tiles in the hash grid (cloth stays within a couple of metres of its origin)
+
+
+@dataclasses.dataclass(frozen=True)
+class ClothConfig:
+    """Cloth physics, SI units. Defaults and reasons are in docs/simcloth.md."""
+
+    substeps: int = 16  # per control step; with control_dt = 0.02 s this is a 1.25 ms substep
+    gravity: float = -9.81  # m/s^2 along z
+    damping: float = 1.0  # 1/s, linear velocity damping (air drag and internal friction stand-in)
+    stretch_compliance: float = 0.0  # m/N; 0 = as inextensible as the substeps allow
+    bend_compliance: float = 2.0e-4  # m/N; resistance to folding (small = drapes like fabric)
+    relaxation: float = 1.5  # Jacobi over-relaxation factor for the averaged constraint corrections
+    thickness: float = 0.0  # collision distance between particles (m); 0 = 0.6 x mean rest edge length
+    table_friction: float = 0.75  # Coulomb coefficient against the table (SoftGym's dynamic friction)
+    self_friction: float = 0.6  # Coulomb-like coefficient between touching cloth particles
+    self_collision: bool = True
+    mass_per_area: float = 3.125  # kg/m^2 -> a 0.4 m towel weighs 0.5 kg as in the benchmark
+    settle_speed: float = 0.06  # m/s: at rest below this for settle_steps control steps (SoftGym: 0.6 mm per 1/100 s)
+    settle_steps: int = 10
+    max_settle_steps: int = 200
+    max_speed: float = 10.0  # m/s clamp that keeps a bad grasp from launching particles
+
+    def __post_init__(self):
+        check(self.substeps >= 1, "substeps", "must be >= 1")
+        check(self.stretch_compliance >= 0, "stretch_compliance", "must be >= 0")
+        check(self.bend_compliance >= 0, "bend_compliance", "must be >= 0")
+        check(0.0 < self.relaxation < 2.0, "relaxation", "must be in (0, 2)")
+        check(self.thickness >= 0, "thickness", "must be >= 0")
+        check(self.table_friction >= 0, "table_friction", "must be >= 0")
+        check(self.self_friction >= 0, "self_friction", "must be >= 0")
+        check(self.mass_per_area > 0, "mass_per_area", "must be > 0")
+        check(self.damping >= 0, "damping", "must be >= 0")
+        check(self.settle_speed > 0, "settle_speed", "must be > 0")
+        check(self.settle_steps >= 1, "settle_steps", "must be >= 1")
+        check(self.max_settle_steps >= 0, "max_settle_steps", "must be >= 0")
+        check(self.max_speed > 0, "max_speed", "must be > 0")
+
+
+@wp.func
+def _env_offset(e: int):
+    cols = 64
+    return wp.vec3(float(e % cols) * ENV_SPACING, float(e // cols) * ENV_SPACING, 0.0)
+
+
+@wp.func
+def _lerp_tip(tip: wp.array2d(dtype=wp.vec3), e: int, k: int, a: float):
+    return tip[e, wp.max(k - 1, 0)] * (1.0 - a) + tip[e, k] * a
+
+
+@wp.func
+def _lerp_gap(gap: wp.array2d(dtype=float), e: int, k: int, a: float):
+    return gap[e, wp.max(k - 1, 0)] * (1.0 - a) + gap[e, k] * a
+
+
+@wp.kernel
+def _predict(
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    frozen: wp.array(dtype=wp.int32),
+    attached: wp.array(dtype=wp.int32),
+    attach_offset: wp.array(dtype=wp.vec3),
+    tip: wp.array2d(dtype=wp.vec3),
+    n: int,
+    k: int,
+    a: float,
+    dt: float,
+    gravity: float,
+    damping: float,
+    max_speed: float,
+    p: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    e = i // n
+    if frozen[e] != 0:
+        p[i] = x[i]
+    elif attached[i] != 0:
+        p[i] = _lerp_tip(tip, e, k, a) + attach_offset[i]
+    else:
+        vel = (v[i] + wp.vec3(0.0, 0.0, gravity * dt)) * wp.max(0.0, 1.0 - damping * dt)
+        s = wp.length(vel)
+        if s > max_speed:
+            vel = vel * (max_speed / s)
+        p[i] = x[i] + vel * dt
+
+
+@wp.kernel
+def _shift(p: wp.array(dtype=wp.vec3), n: int, shifted: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    shifted[i] = p[i] + _env_offset(i // n)
+
+
+@wp.func
+def _project(
+    p: wp.array(dtype=wp.vec3),
+    c: int,
+    e: int,
+    ci: wp.array(dtype=wp.int32),
+    cj: wp.array(dtype=wp.int32),
+    crest: wp.array(dtype=float),
+    ckind: wp.array(dtype=wp.int32),
+    attached: wp.array(dtype=wp.int32),
+    scale: float,
+    w: float,
+    stretch_alpha: float,
+    bend_alpha: float,
+    n: int,
+    inv_dt2: float,
+):
+    """XPBD distance constraint c of env e (one iteration, lambda starting at 0 each substep)."""
+    i = e * n + ci[c]
+    j = e * n + cj[c]
+    wi = w
+    wj = w
+    if attached[i] != 0:
+        wi = 0.0
+    if attached[j] != 0:
+        wj = 0.0
+    alpha = stretch_alpha
+    if ckind[c] == 1:
+        alpha = bend_alpha
+    denom = wi + wj + alpha * inv_dt2
+    d = p[i] - p[j]
+    dist = wp.length(d)
+    if denom > 0.0 and dist > 1.0e-9:
+        lam = (dist - crest[c] * scale) / (denom * dist)
+        p[i] = p[i] - d * (wi * lam)
+        p[j] = p[j] + d * (wj * lam)
+
+
+@wp.kernel
+def _constraints_color(
+    p: wp.array(dtype=wp.vec3),
+    ci: wp.array(dtype=wp.int32),
+    cj: wp.array(dtype=wp.int32),
+    crest: wp.array(dtype=float),
+    ckind: wp.array(dtype=wp.int32),
+    attached: wp.array(dtype=wp.int32),
+    frozen: wp.array(dtype=wp.int32),
+    scale: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    stretch_alpha: wp.array(dtype=float),
+    bend_alpha: wp.array(dtype=float),
+    n: int,
+    inv_dt2: float,
+    first: int,
+    count: int,
+):
+    """One colour of the Gauss-Seidel sweep in parallel (GPU): no two constraints of a colour share a particle."""
+    tid = wp.tid()
+    e = tid // count
+    if frozen[e] == 0:
+        _project(p, first + tid - e * count, e, ci, cj, crest, ckind, attached, scale[e], inv_mass[e],
+                 stretch_alpha[e], bend_alpha[e], n, inv_dt2)
+
+
+@wp.kernel
+def _constraints_serial(
+    p: wp.array(dtype=wp.vec3),
+    ci: wp.array(dtype=wp.int32),
+    cj: wp.array(dtype=wp.int32),
+    crest: wp.array(dtype=float),
+    ckind: wp.array(dtype=wp.int32),
+    attached: wp.array(dtype=wp.int32),
+    frozen: wp.array(dtype=wp.int32),
+    scale: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    stretch_alpha: wp.array(dtype=float),
+    bend_alpha: wp.array(dtype=float),
+    n: int,
+    inv_dt2: float,
+):
+    """The whole sweep, colour by colour, in one launch per env (CPU): same arithmetic as the coloured launches."""
+    e = wp.tid()
+    if frozen[e] == 0:
+        for c in range(ci.shape[0]):
+            _project(p, c, e, ci, cj, crest, ckind, attached, scale[e], inv_mass[e], stretch_alpha[e],
+                     bend_alpha[e], n, inv_dt2)
+
+
+@wp.kernel
+def _tether(
+    p: wp.array(dtype=wp.vec3),
+    anchor: wp.array(dtype=wp.int32),
+    attached: wp.array(dtype=wp.int32),
+    frozen: wp.array(dtype=wp.int32),
+    geodesic: wp.array2d(dtype=wp.float16),
+    scale: wp.array(dtype=float),
+    n: int,
+):
+    """Long-range attachment: no particle may be farther from the grasped anchor than along the rest surface.
+
+    Without it the whole weight of a hanging cloth rests on the few springs next to the grasp and those stretch
+    far more than fabric does (Kim et al. 2012, "Long Range Attachments").
+    """
+    i = wp.tid()
+    e = i // n
+    la = anchor[e]
+    if frozen[e] != 0 or la >= n or attached[i] != 0:
+        return
+    li = i - e * n
+    d = p[i] - p[e * n + la]
+    dist = wp.length(d)
+    limit = float(geodesic[li, la]) * scale[e]
+    if dist > limit:
+        p[i] = p[e * n + la] + d * (limit / dist)
+
+
+@wp.kernel
+def _collide(
+    x: wp.array(dtype=wp.vec3),
+    p: wp.array(dtype=wp.vec3),
+    shifted: wp.array(dtype=wp.vec3),
+    rest_pos: wp.array(dtype=wp.vec3),
+    attached: wp.array(dtype=wp.int32),
+    frozen: wp.array(dtype=wp.int32),
+    scale: wp.array(dtype=float),
+    table_mu: wp.array(dtype=float),
+    self_mu: wp.array(dtype=float),
+    fingers_on: wp.array(dtype=wp.int32),
+    tip: wp.array2d(dtype=wp.vec3),
+    gap: wp.array2d(dtype=float),
+    finger_half: wp.vec3,
+    grid: wp.uint64,
+    self_collision: int,
+    n: int,
+    k: int,
+    a: float,
+    thickness: float,
+    p_out: wp.array(dtype=wp.vec3),
+):
+    """Jacobi pass over contacts: cloth-cloth (hash grid), gripper fingers (one-way), table with friction."""
+    i = wp.tid()
+    e = i // n
+    li = i - e * n
+    if frozen[e] != 0 or attached[i] != 0:
+        p_out[i] = p[i]
+        return
+    pi = p[i]
+    s_e = scale[e]
+    h = thickness * s_e
+    if self_collision != 0:
+        push = wp.vec3(0.0)
+        ncontact = float(0.0)
+        qi = shifted[i]
+        disp_i = p[i] - x[i]
+        query = wp.hash_grid_query(grid, qi, h)
+        j = int(0)
+        while wp.hash_grid_query_next(query, j):
+            if j != i and j // n == e:
+                d = p[i] - p[j]
+                dist = wp.length(d)
+                if dist < h and dist > 1.0e-9:
+                    # pairs that are this close in the rest pose are neighbours, not contacts
+                    if wp.length(rest_pos[li] - rest_pos[j - e * n]) * s_e > 1.5 * h:
+                        nrm = d / dist
+                        pen = h - dist
+                        push = push + nrm * (0.5 * pen)
+                        # friction: damp the relative tangential motion over this substep
+                        rel = disp_i - (p[j] - x[j])
+                        tang = rel - nrm * wp.dot(rel, nrm)
+                        tl = wp.length(tang)
+                        if tl > 1.0e-12:
+                            push = push - tang * (0.5 * wp.min(1.0, self_mu[e] * pen / tl))
+                        ncontact += 1.0
+        if ncontact > 0.0:
+            pi = pi + push / wp.max(1.0, ncontact * 0.5)
+
+    if fingers_on[e] != 0:
+        t = _lerp_tip(tip, e, k, a)
+        g = _lerp_gap(gap, e, k, a)
+        r = 0.5 * h
+        for side in range(2):
+            sign = float(2 * side - 1)
+            fc = t + wp.vec3(sign * (0.5 * g + finger_half[0]), 0.0, finger_half[2])
+            q = pi - fc
+            ex = finger_half[0] + r - wp.abs(q[0])
+            ey = finger_half[1] + r - wp.abs(q[1])
+            ez = finger_half[2] + r - wp.abs(q[2])
+            if ex > 0.0 and ey > 0.0 and ez > 0.0:
+                if ex <= ey and ex <= ez:
+                    pi = pi + wp.vec3(wp.sign(q[0]) * ex, 0.0, 0.0)
+                elif ey <= ez:
+                    pi = pi + wp.vec3(0.0, wp.sign(q[1]) * ey, 0.0)
+                else:
+                    pi = pi + wp.vec3(0.0, 0.0, wp.sign(q[2]) * ez)
+
+    floor = 0.5 * h
+    if pi[2] < floor:
+        pen = floor - pi[2]
+        pi = wp.vec3(pi[0], pi[1], floor)
+        dx = pi[0] - x[i][0]
+        dy = pi[1] - x[i][1]
+        tl = wp.sqrt(dx * dx + dy * dy)
+        mu = table_mu[e]
+        if tl < mu * pen:
+            pi = wp.vec3(x[i][0], x[i][1], floor)
+        elif tl > 1.0e-12:
+            f = 1.0 - mu * pen / tl
+            pi = wp.vec3(x[i][0] + dx * f, x[i][1] + dy * f, floor)
+    p_out[i] = pi
+
+
+@wp.kernel
+def _update(
+    x: wp.array(dtype=wp.vec3),
+    p: wp.array(dtype=wp.vec3),
+    frozen: wp.array(dtype=wp.int32),
+    n: int,
+    inv_dt: float,
+    v: wp.array(dtype=wp.vec3),
+    max_speed_env: wp.array(dtype=float),
+):
+    i = wp.tid()
+    e = i // n
+    if frozen[e] != 0:
+        v[i] = wp.vec3(0.0)
+        return
+    vel = (p[i] - x[i]) * inv_dt
+    v[i] = vel
+    x[i] = p[i]
+    wp.atomic_max(max_speed_env, e, wp.length(vel))
+
+
+@wp.kernel
+def _grasp(
+    x: wp.array(dtype=wp.vec3),
+    hold: wp.array2d(dtype=wp.int32),
+    tip: wp.array2d(dtype=wp.vec3),
+    gap: wp.array2d(dtype=float),
+    attach_index: wp.array(dtype=wp.int32),
+    frozen: wp.array(dtype=wp.int32),
+    grasp_half: wp.vec3,
+    n: int,
+    k: int,
+    attached: wp.array(dtype=wp.int32),
+    attach_offset: wp.array(dtype=wp.vec3),
+    grasped: wp.array(dtype=wp.int32),
+    anchor: wp.array(dtype=wp.int32),
+):
+    """Attach on the jaw's closing edge, release on its opening edge (control step k)."""
+    i = wp.tid()
+    e = i // n
+    if frozen[e] != 0:
+        return
+    prev = hold[e, wp.max(k - 1, 0)]
+    if k == 0:
+        prev = 0
+    now = hold[e, k]
+    if now != 0 and prev == 0:
+        t = tip[e, k]
+        idx = attach_index[e]
+        take = int(0)
+        if idx >= 0:
+            if i - e * n == idx:
+                take = 1
+        else:
+            q = x[i] - t
+            if wp.abs(q[0]) <= grasp_half[0] and wp.abs(q[1]) <= grasp_half[1] and q[2] >= -grasp_half[2]:
+                if q[2] <= grasp_half[2]:
+                    take = 1
+        if take != 0:
+            attached[i] = 1
+            attach_offset[i] = x[i] - t
+            wp.atomic_add(grasped, e, 1)
+            wp.atomic_min(anchor, e, i - e * n)
+    if now == 0 and prev != 0:
+        attached[i] = 0
+        anchor[e] = n
+
+
+@wp.kernel
+def _settle(
+    active: wp.array2d(dtype=wp.int32),
+    k: int,
+    settle_speed: float,
+    settle_steps: int,
+    max_settle: int,
+    max_speed_env: wp.array(dtype=float),
+    calm: wp.array(dtype=wp.int32),
+    since: wp.array(dtype=wp.int32),
+    frozen: wp.array(dtype=wp.int32),
+    steps: wp.array(dtype=wp.int32),
+):
+    e = wp.tid()
+    if frozen[e] != 0:
+        return
+    steps[e] = k + 1
+    running = int(0)
+    if k < active.shape[1]:
+        running = active[e, k]
+    if running != 0:
+        calm[e] = 0
+    else:
+        since[e] = since[e] + 1
+        if max_speed_env[e] < settle_speed:
+            calm[e] = calm[e] + 1
+        else:
+            calm[e] = 0
+        if calm[e] >= settle_steps or since[e] >= max_settle:
+            frozen[e] = 1
+    max_speed_env[e] = 0.0
+
+
+class ClothSolver:
+    """Cloth of ``num_envs`` envs sharing ``springs``; ``simulate`` runs one primitive along a gripper trajectory."""
+
+    def __init__(
+        self,
+        rest_positions: np.ndarray,
+        springs: SpringTable,
+        num_envs: int,
+        cfg: ClothConfig,
+        control_dt: float,
+        finger_half: np.ndarray,
+        grasp_half: np.ndarray,
+        geodesic: np.ndarray,
+        device=None,
+    ):
+        self.cfg = cfg
+        self.num_envs = num_envs
+        self.n = len(rest_positions)
+        self.control_dt = float(control_dt)
+        self.device = wp.get_device(device)
+        self.finger_half = wp.vec3(*map(float, finger_half))
+        self.grasp_half = wp.vec3(*map(float, grasp_half))
+        mean_edge = float(np.mean(springs.rest[springs.kind == 0]))
+        self.thickness = cfg.thickness if cfg.thickness > 0 else 0.6 * mean_edge
+        dev = self.device
+        self.rest_pos = wp.array(rest_positions.astype(np.float32), dtype=wp.vec3, device=dev)
+        cons, self.colors = color_constraints(springs)
+        self.ci = wp.array(cons[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
+        self.cj = wp.array(cons[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
+        self.ckind = wp.array(cons[:, 2].astype(np.int32), dtype=wp.int32, device=dev)
+        self.crest = wp.array(springs_rest(springs, cons), dtype=float, device=dev)
+        m = num_envs * self.n
+        self.p = wp.zeros(m, dtype=wp.vec3, device=dev)
+        self.p2 = wp.zeros(m, dtype=wp.vec3, device=dev)
+        self.shifted = wp.zeros(m, dtype=wp.vec3, device=dev)
+        self.attached = wp.zeros(m, dtype=wp.int32, device=dev)
+        self.attach_offset = wp.zeros(m, dtype=wp.vec3, device=dev)
+        self.max_speed_env = wp.zeros(num_envs, dtype=float, device=dev)
+        self.calm = wp.zeros(num_envs, dtype=wp.int32, device=dev)
+        self.since = wp.zeros(num_envs, dtype=wp.int32, device=dev)
+        self.anchor = wp.zeros(num_envs, dtype=wp.int32, device=dev)
+        self.geodesic = wp.array(geodesic.astype(np.float16), dtype=wp.float16, device=dev)
+        self.grid = wp.HashGrid(32, 32, 32, device=dev) if cfg.self_collision else None
+
+    def simulate(
+        self,
+        x: wp.array,
+        v: wp.array,
+        params: dict[str, wp.array],
+        tip: wp.array,
+        gap: wp.array,
+        hold: wp.array,
+        active: wp.array,
+        attach_index: wp.array,
+        fingers_on: wp.array,
+        frozen: wp.array,
+        steps: wp.array,
+        grasped: wp.array,
+        on_step=None,
+    ) -> None:
+        """Advance ``x``/``v`` in place through one primitive; ``frozen``/``steps``/``grasped`` are (E,) outputs.
+
+        ``frozen`` must come in zeroed (or 1 for envs to leave untouched). ``params`` holds per-env arrays
+        ``scale``, ``inv_mass``, ``stretch_alpha``, ``bend_alpha``, ``table_mu``, ``self_mu``. The trajectory
+        arrays are (E, T): finger tip, jaw gap, holding and active flags (see simcloth.gripper).
+        ``on_step(k)``, if given, is called after every control step k (used to record video frames).
+        """
+        cfg, n, dev, num_envs = self.cfg, self.n, self.device, self.num_envs
+        m = num_envs * n
+        sub_dt = self.control_dt / cfg.substeps
+        inv_dt2 = 1.0 / (sub_dt * sub_dt)
+        h = self.thickness
+        for arr in (self.attached, self.calm, self.since, self.max_speed_env, grasped):
+            arr.zero_()
+        self.anchor.fill_(n)
+        traj_len = tip.shape[1]
+        pr = params
+        # Launches are recorded once per call and relaunched with new scalars: Python launch overhead dominates
+        # small CPU batches otherwise.
+        rec = dict(device=dev, record_cmd=True)
+        grasp = wp.launch(_grasp, dim=m, inputs=[x, hold, tip, gap, attach_index, frozen, self.grasp_half, n, 0],
+                          outputs=[self.attached, self.attach_offset, grasped, self.anchor], **rec)
+        tether = wp.launch(_tether, dim=m, inputs=[self.p, self.anchor, self.attached, frozen, self.geodesic,
+                                                   pr["scale"], n], **rec)
+        predict = wp.launch(_predict, dim=m, inputs=[x, v, frozen, self.attached, self.attach_offset, tip, n, 0, 0.0,
+                                                     sub_dt, cfg.gravity, cfg.damping, cfg.max_speed],
+                            outputs=[self.p], **rec)
+        cons_args = [self.p, self.ci, self.cj, self.crest, self.ckind, self.attached, frozen, pr["scale"],
+                     pr["inv_mass"], pr["stretch_alpha"], pr["bend_alpha"], n, inv_dt2]
+        if dev.is_cpu:
+            constraints = [wp.launch(_constraints_serial, dim=num_envs, inputs=cons_args, **rec)]
+        else:
+            constraints = [wp.launch(_constraints_color, dim=num_envs * count, inputs=cons_args + [first, count], **rec)
+                           for first, count in self.colors]
+        use_grid = self.grid is not None
+        shift = wp.launch(_shift, dim=m, inputs=[self.p, n], outputs=[self.shifted], **rec)
+        collide = wp.launch(_collide, dim=m, inputs=[x, self.p, self.shifted, self.rest_pos, self.attached, frozen,
+                                                     pr["scale"], pr["table_mu"], pr["self_mu"], fingers_on, tip, gap,
+                                                     self.finger_half, self.grid.id if use_grid else wp.uint64(0),
+                                                     int(use_grid), n, 0, 0.0, h],
+                            outputs=[self.p2], **rec)
+        update = wp.launch(_update, dim=m, inputs=[x, self.p2, frozen, n, 1.0 / sub_dt],
+                           outputs=[v, self.max_speed_env], **rec)
+        settle = wp.launch(_settle, dim=num_envs, inputs=[active, 0, cfg.settle_speed, cfg.settle_steps,
+                                                          cfg.max_settle_steps, self.max_speed_env],
+                           outputs=[self.calm, self.since, frozen, steps], **rec)
+        for k in range(traj_len + cfg.max_settle_steps):
+            kk = min(k, traj_len - 1)
+            if k < traj_len:
+                grasp.set_param_by_name("k", kk)
+                grasp.launch()
+            for s in range(cfg.substeps):
+                a = float(s + 1) / cfg.substeps if k < traj_len else 1.0
+                for cmd in (predict, collide):
+                    cmd.set_param_by_name("k", kk)
+                    cmd.set_param_by_name("a", a)
+                predict.launch()
+                for cmd in constraints:
+                    cmd.launch()
+                tether.launch()
+                if use_grid:
+                    shift.launch()
+                    self.grid.build(self.shifted, h)
+                collide.launch()
+                update.launch()
+            settle.set_param_by_name("k", k)
+            settle.launch()
+            if on_step is not None:
+                on_step(k)
+            if int(frozen.numpy().min()) == 1:
+                break

@@ -1,0 +1,209 @@
+"""World models: exact parameter counts, config errors, and the observe/imagine interface on tiny models."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from clothwm.config import ConfigError
+from worldmodel import cli
+from worldmodel.config import ImageConfig, ModelConfig, load_config
+from worldmodel.models import abstract_model, build_model, param_table
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "worldmodel"
+
+TSSM_TABLE = {  # REFERENCE §5 / Table 3.1 (transition = component sum; the dissertation prints 11,228,397)
+    "encoder": 1_551_312,
+    "transition": 11_228_424,
+    "transition.transformer": 9_846_496,
+    "transition.mlps": 1_381_928,
+    "decoder": 8_977_299,
+    "reward": 734_801,
+    "total": 22_491_836,
+}
+RSSM_TABLE_6CH = {  # Table 3.1, 6 image channels in and out
+    "encoder": 691_680,
+    "transition": 557_520,
+    "transition.gru": 241_200,
+    "transition.mlps": 316_320,
+    "decoder": 3_799_014,
+    "reward": 86_601,
+    "total": 5_134_815,
+}
+
+
+def _table(name, **image):
+    cfg = load_config(CONFIGS / f"{name}.yaml").model
+    if image:
+        cfg = dataclasses.replace(cfg, image=dataclasses.replace(cfg.image, **image))
+    return param_table(abstract_model(cfg))
+
+
+def test_tssm_counts_match_the_dissertation():
+    table = _table("tssm")
+    for key, n in TSSM_TABLE.items():
+        assert table[key] == n, key
+    for i in range(4):
+        assert table[f"transition.transformer.layer{i}"] == 2_461_624
+
+
+def test_rssm_counts_match_table_3_1():
+    table = _table("rssm", inputs=("rgb", "goal_rgb"), outputs=("rgb", "goal_rgb"))
+    for key, n in RSSM_TABLE_6CH.items():
+        assert table[key] == n, key
+    table3 = _table("rssm")
+    assert (table3["encoder"], table3["decoder"]) == (690_144, 3_795_555)
+
+
+def test_variant_counts():
+    two = _table("tssm-2layer")
+    assert two["transition.transformer"] == 2 * 2_461_624
+    assert _table("tssm-mse-reward")["reward"] == 734_801
+    assert _table("tssm-small-reward")["reward"] == 632 * 200 + 200 + 200 * 200 + 200 + 201
+    cat = _table("tssm-categorical")
+    # 1024-way stats instead of 64: posterior/prior output layers and the token input layer grow.
+    assert cat["transition.mlps"] == 1_381_928 + 2 * 600 * (1024 - 64) + 2 * (1024 - 64) + 600 * (1024 - 32)
+    d2m = _table("tssm", inputs=("depth",), outputs=("mask",))
+    assert d2m["encoder"] == 1_551_312 - 2 * 16 * 48 and d2m["decoder"] == 8_977_299 - 2 * (36 * 48 + 1)
+
+
+def test_info_cli_prints_table(capsys):
+    assert cli.main(["info", "--config", str(CONFIGS / "tssm.yaml")]) == 0
+    out = capsys.readouterr().out
+    assert "22,491,836" in out and "9,846,496" in out and "1,551,312" in out
+
+
+@pytest.mark.parametrize("override, key", [
+    ("model.tssm.layerz=3", "model.tssm.layerz"),
+    ("model.decoder.kernels=[5,5,6]", "model.decoder.kernels"),
+    ("model.image.size=32", "model.encoder.kernels"),
+    ("model.image.size=72", "model.decoder.kernels"),
+    ("model.image.inputs=[rgbd]", "model.image.inputs"),
+    ("model.tssm.stoch=beta", "model.tssm.stoch"),
+    ("optim.name=adam", "optim.weight_decay"),
+    ("loss.overshooting_distance=2", "loss.overshooting_distance"),
+])
+def test_bad_config_names_the_key(override, key):
+    with pytest.raises(ConfigError, match=key.replace("[", r"\[")):
+        load_config(CONFIGS / "tssm.yaml", [override])
+
+
+def test_bad_config_cli_exits_cleanly(capsys):
+    assert cli.main(["info", "--config", str(CONFIGS / "tssm.yaml"), "--set", "model.tssm.heads=0"]) == 2
+    assert "model.tssm.heads" in capsys.readouterr().err
+
+
+def test_partial_section_keeps_kind_defaults():
+    cfg = load_config(CONFIGS / "tssm-tiny.yaml", ["model.encoder={act: relu}"]).model
+    assert cfg.encoder.channels == (48, 96, 192, 384) and cfg.encoder.act == "relu"
+    assert ModelConfig(kind="rssm").decoder.embed == 1024
+
+
+# --- interface on tiny models ---------------------------------------------------------------------------
+
+B, T, K = 2, 6, 3
+
+
+@pytest.fixture(scope="module", params=["tssm-tiny", "rssm-tiny"])
+def tiny(request):
+    cfg = load_config(CONFIGS / f"{request.param}.yaml").model
+    model = build_model(cfg, seed=1)
+    observe = jax.jit(lambda i, a, f: model.observe(i, a, f))
+    infer = jax.jit(lambda i, a, f: model.infer(i, a, f)[:2])
+    imagine = jax.jit(lambda c, a, k: model.imagine(c, a, k))
+    return model, observe, infer, imagine
+
+
+def _inputs(seed=0, first_at=None):
+    k1, k2 = jax.random.split(jax.random.key(seed))
+    images = jax.random.uniform(k1, (B, T, 64, 64, 3)) - 0.5
+    actions = jax.random.uniform(k2, (B, T, 4), minval=-1, maxval=1)
+    is_first = jnp.zeros((B, T), bool)
+    if first_at is not None:
+        is_first = is_first.at[:, first_at].set(True)
+    return images, actions, is_first
+
+
+def _close(a, b, tol=1e-5):
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=tol, rtol=tol), a, b)
+
+
+def test_shapes_and_decode(tiny):
+    model, observe, _, imagine = tiny
+    images, actions, is_first = _inputs()
+    post, ctx = observe(images, actions, is_first)
+    prior = imagine(ctx, actions[:, :K], jax.random.key(0))
+    assert post["stoch"].shape[:2] == (B, T) and prior["deter"].shape[:2] == (B, K)
+    assert model.decode(prior).shape == (B, K, 64, 64, 3)
+    assert model.reward(post).shape == (B, T)
+
+
+def test_window_spanning_two_episodes_matches_second_alone(tiny):
+    _, _, infer, _ = tiny
+    images, actions, is_first = _inputs(first_at=3)
+    post, prior = infer(images, actions, is_first)
+    alone_post, alone_prior = infer(images[:, 3:], actions[:, 3:], jnp.zeros((B, T - 3), bool))
+    _close(jax.tree.map(lambda x: x[:, 3:], post), alone_post)
+    _close(jax.tree.map(lambda x: x[:, 3:], prior), alone_prior)
+
+
+def test_future_actions_leave_past_priors_unchanged(tiny):
+    _, _, infer, imagine = tiny
+    images, actions, is_first = _inputs()
+    _, prior = infer(images, actions, is_first)
+    _, prior2 = infer(images, actions.at[:, 4:].set(0.3), is_first)
+    _close(jax.tree.map(lambda x: x[:, :4], prior), jax.tree.map(lambda x: x[:, :4], prior2), 0)
+    assert not np.allclose(prior["mean" if "mean" in prior else "logits"][:, 4],
+                           prior2["mean" if "mean" in prior2 else "logits"][:, 4])
+    _, ctx = tiny[1](images, actions, is_first)
+    fut = actions[:, :K]
+    a = imagine(ctx, fut, jax.random.key(5))
+    b = imagine(ctx, fut.at[:, 2].set(-0.7), jax.random.key(5))
+    _close(jax.tree.map(lambda x: x[:, :2], a), jax.tree.map(lambda x: x[:, :2], b), 0)
+
+
+def test_context_broadcasts_across_candidates(tiny):
+    _, observe, _, imagine = tiny
+    images, actions, is_first = _inputs(first_at=2)
+    _, ctx = observe(images, actions, is_first)
+    one = jax.tree.map(lambda x: x[1:2], ctx)
+    cands = jax.random.uniform(jax.random.key(3), (5, K, 4), minval=-1, maxval=1)
+    many = imagine(one, cands, None)
+    for j in range(5):
+        single = imagine(one, cands[j:j + 1], None)
+        _close(jax.tree.map(lambda x: x[j:j + 1], many), single)
+
+
+@pytest.mark.parametrize("stoch", ["gaussian", "categorical"])
+def test_tssm_cache_equals_recompute(stoch):
+    cfg = load_config(CONFIGS / "tssm-tiny.yaml", [f"model.tssm.stoch={stoch}"]).model
+    model = build_model(cfg, seed=2)
+    images, actions, is_first = _inputs(seed=1, first_at=2)
+    fut = jax.random.uniform(jax.random.key(9), (B, 4, 4), minval=-1, maxval=1)
+    key = jax.random.key(4)
+    _, ctx = jax.jit(lambda i, a, f: model.observe(i, a, f))(images, actions, is_first)
+    cached = jax.jit(lambda c, a, k: model.imagine(c, a, k))(ctx, fut, key)
+    ref = jax.jit(lambda i, a, f, u, k: model.imagine_uncached(i, a, f, u, k))(images, actions, is_first, fut, key)
+    _close(cached, ref, 1e-5)
+
+
+def test_rssm_imagine_continues_observe():
+    """Imagining with the observed actions from the state before the last step reproduces its prior."""
+    cfg = load_config(CONFIGS / "rssm-tiny.yaml").model
+    model = build_model(cfg, seed=3)
+    images, actions, is_first = _inputs(seed=2)
+    _, prior, _ = model.infer(images, actions, is_first)
+    _, ctx = model.observe(images[:, :-1], actions[:, :-1], is_first[:, :-1])
+    step = model.imagine(ctx, actions[:, -1:], None)
+    _close(step["mean"][:, 0], prior["mean"][:, -1])
+    _close(step["std"][:, 0], prior["std"][:, -1])
+
+
+def test_image_config_channels():
+    img = ImageConfig(inputs=("rgb", "depth", "mask"), outputs=("mask",))
+    assert (img.in_channels, img.out_channels) == (5, 1)

@@ -1,0 +1,50 @@
+"""Data parallelism: the 8-device (CPU) update equals the 1-device update within float tolerance."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+SCRIPT = textwrap.dedent("""
+    import jax, numpy as np
+    assert jax.device_count() == 8, jax.devices()
+    from worldmodel import data as wdata, parallel
+    from worldmodel.config import load_config
+    from worldmodel.synthetic import episodes
+    from worldmodel.train import init_state, make_step, step_key
+
+    cfg = load_config("configs/worldmodel/tssm-tiny.yaml", ["data.batch=8", "model.tssm.dropout=0.0"])
+    steps = wdata.to_steps(episodes(n=4, T=5, size=64, seed=1), cfg.model.image)
+    out = {}
+    for n in (1, 8):
+        mesh = parallel.make_mesh(jax.devices()[:n])
+        graphdef, tx, state = init_state(cfg)
+        state = parallel.replicate(state, mesh)
+        _, sampled = make_step(graphdef, tx, cfg, mesh)
+        dev = parallel.replicate_host(steps, mesh)
+        for i in range(2):
+            state, m = sampled(state, dev, step_key(0, i))
+        out[n] = (jax.device_get(state.params), float(m["loss"]))
+        if n == 8:
+            leaf = jax.tree.leaves(state.params)[0]
+            assert len(leaf.sharding.device_set) == 8
+    (p1, l1), (p8, l8) = out[1], out[8]
+    assert abs(l1 - l8) <= 1e-4 * abs(l1), (l1, l8)
+    err = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in
+              zip(jax.tree.leaves(p1), jax.tree.leaves(p8)))
+    assert err < 1e-4, err
+    print("OK", l1, l8, err)
+""")
+
+
+def test_eight_device_step_matches_one_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", SCRIPT], cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "OK" in res.stdout

@@ -1,0 +1,237 @@
+"""Transformer state-space model: the dissertation's TransDreamer adaptation (REFERENCE §5).
+
+* Posterior q(z_t | e_t) from the observation embedding alone, so all posteriors of a sequence come in parallel.
+* Token x_t = elu(W [z_{t-1}, a_t]) (z_{-1} = 0 and a = 0 at an episode start), plus sinusoidal position
+  (sin block, then cos block) counted from the episode's first visible step.
+* Causal pre-LayerNorm transformer; attention never crosses an episode boundary; no final LayerNorm;
+  h_t = last layer's output; prior p(z_t | h_t) from an MLP. Gaussian std = 2 sigmoid(x / 2), or 32 x 32
+  categoricals with straight-through samples.
+* ``imagine`` extends the observed keys/values (the context) with a cache of the imagined steps.
+
+Dropout (rate ``tssm.dropout``) acts on the transformer input, after each attention output and after each FFN,
+only when a dropout key is given (training).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from worldmodel import dists
+from worldmodel.base import WorldModel, broadcast_context, segment_starts
+from worldmodel.config import ACTION_DIM, ModelConfig, TSSMConfig
+from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout
+
+
+def sinusoid(pos, dim: int):
+    """Sinusoidal position code (..., dim): sin block then cos block."""
+    inv_freq = 1.0 / (10000.0 ** (jnp.arange(0, dim, 2, dtype=jnp.float32) / dim))
+    ang = pos[..., None].astype(jnp.float32) * inv_freq
+    return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], axis=-1)
+
+
+class Block(nnx.Module):
+    """Pre-LN layer: x + Attn(LN(x)); x + FFN(LN(x)). Projections q, k, v, out have no bias."""
+
+    def __init__(self, cfg: TSSMConfig, *, rngs: nnx.Rngs):
+        d, w = cfg.d_model, cfg.heads * cfg.head_dim
+        self.cfg = cfg
+        self.ln_attn = nnx.LayerNorm(d, rngs=rngs)
+        self.q = nnx.Linear(d, w, use_bias=False, rngs=rngs)
+        self.k = nnx.Linear(d, w, use_bias=False, rngs=rngs)
+        self.v = nnx.Linear(d, w, use_bias=False, rngs=rngs)
+        self.out = nnx.Linear(w, d, use_bias=False, rngs=rngs)
+        self.ln_ffn = nnx.LayerNorm(d, rngs=rngs)
+        self.ffn_in = nnx.Linear(d, cfg.ffn, rngs=rngs)
+        self.ffn_out = nnx.Linear(cfg.ffn, d, rngs=rngs)
+
+    def qkv(self, x):
+        xn = self.ln_attn(x)
+        shape = x.shape[:-1] + (self.cfg.heads, self.cfg.head_dim)
+        return self.q(xn).reshape(shape), self.k(xn).reshape(shape), self.v(xn).reshape(shape)
+
+    def finish(self, x, attn, keys):
+        """Residual updates after attention values ``attn`` (..., heads, head_dim) were computed."""
+        k1, k2 = (None, None) if keys is None else keys
+        x = x + dropout(self.out(attn.reshape(attn.shape[:-2] + (-1,))), self.cfg.dropout, k1)
+        y = self.ffn_out(jax.nn.relu(self.ffn_in(self.ln_ffn(x))))
+        return x + dropout(y, self.cfg.dropout, k2)
+
+
+class TSSM(WorldModel):
+    kind = "tssm"
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        t = cfg.tssm
+        self.cfg = cfg
+        self.encoder = ConvEncoder(cfg.image.in_channels, cfg.encoder, rngs=rngs)
+        stat_dim = 2 * t.stoch_size if t.stoch == "gaussian" else t.stoch_flat
+        self.post_net = MLP([cfg.embed_dim, t.hidden, stat_dim], "elu", rngs=rngs)
+        self.token_net = nnx.Linear(t.stoch_flat + ACTION_DIM, t.d_model, rngs=rngs)
+        self.blocks = nnx.List([Block(t, rngs=rngs) for _ in range(t.layers)])
+        self.prior_net = MLP([t.d_model, t.hidden, stat_dim], "elu", rngs=rngs)
+        self.decoder = ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, rngs=rngs)
+        rw = cfg.reward
+        self.reward_head = MLP([cfg.feature_dim] + [rw.units] * rw.layers + [1], rw.act, rngs=rngs)
+
+    def param_groups(self):
+        groups = {"encoder": [self.encoder]}
+        for i, blk in enumerate(self.blocks):
+            groups[f"transition.transformer.layer{i}"] = [blk]
+        groups["transition.mlps"] = [self.post_net, self.token_net, self.prior_net]
+        groups["decoder"] = [self.decoder]
+        groups["reward"] = [self.reward_head]
+        return groups
+
+    # -- pieces ---------------------------------------------------------------------------------------------
+    def _stats(self, raw):
+        t = self.cfg.tssm
+        if t.stoch == "gaussian":
+            return dists.gaussian_stats(raw, None)
+        return dists.categorical_stats(raw, t.stoch_size, t.classes)
+
+    def _noise_shape(self, lead):
+        t = self.cfg.tssm
+        return lead + ((t.stoch_size,) if t.stoch == "gaussian" else (t.stoch_size, t.classes))
+
+    def _noise(self, key, lead):
+        shape = self._noise_shape(lead)
+        if key is None:
+            return jnp.zeros(shape)
+        if self.cfg.tssm.stoch == "gaussian":
+            return jax.random.normal(key, shape)
+        return jax.random.gumbel(key, shape)
+
+    def _token(self, z_prev, a, pos):
+        x = jax.nn.elu(self.token_net(jnp.concatenate([z_prev, a], -1)))
+        return x + sinusoid(pos, self.cfg.tssm.d_model)
+
+    def _layer_keys(self, key):
+        if key is None:
+            return None, [None] * len(self.blocks)
+        keys = jax.random.split(key, 1 + 3 * len(self.blocks))
+        return keys[0], [(keys[1 + 3 * i], keys[2 + 3 * i], keys[3 + 3 * i]) for i in range(len(self.blocks))]
+
+    def transformer(self, x, mask, dropout_key=None):
+        """Full-sequence pass: x (B, T, d), mask (B, T, T) -> (last layer (B, T, d), keys, values (B, L, T, H, Dh))."""
+        t = self.cfg.tssm
+        k_in, layer_keys = self._layer_keys(dropout_key)
+        x = dropout(x, t.dropout, k_in)
+        scale = 1.0 / math.sqrt(t.head_dim)
+        ks, vs = [], []
+        for blk, lk in zip(self.blocks, layer_keys):
+            q, k, v = blk.qkv(x)
+            scores = jnp.einsum("bqhd,bkhd->bhqk", q, k) * scale
+            scores = jnp.where(mask[:, None], scores, -1e30)
+            probs = dropout(jax.nn.softmax(scores, -1), t.attn_dropout, None if lk is None else lk[2])
+            attn = jnp.einsum("bhqk,bkhd->bqhd", probs, v)
+            x = blk.finish(x, attn, None if lk is None else lk[:2])
+            ks.append(k)
+            vs.append(v)
+        return x, jnp.stack(ks, 1), jnp.stack(vs, 1)
+
+    def _tokens(self, z_post, actions, first):
+        """Tokens, positions and attention mask for observed steps."""
+        B, T = actions.shape[:2]
+        z_prev = jnp.concatenate([jnp.zeros_like(z_post[:, :1]), z_post[:, :-1]], 1)
+        keep = (~first)[..., None].astype(z_post.dtype)
+        steps = jnp.arange(T)
+        start = jax.lax.cummax(jnp.where(first, steps, 0), axis=1)
+        pos = steps - start
+        seg = jnp.cumsum(first, axis=1)
+        mask = (seg[:, :, None] == seg[:, None, :]) & (steps[:, None] >= steps[None, :])
+        return self._token(z_prev * keep, actions * keep, pos), pos, seg, mask
+
+    # -- interface -----------------------------------------------------------------------------------------
+    def infer(self, images, actions, is_first, key=None, dropout_key=None):
+        B, T = images.shape[:2]
+        first = segment_starts(is_first)
+        post = self._stats(self.post_net(self.encoder(images)))
+        z_post = dists.sample_with(post, self._noise(key, (B, T)))
+        tokens, pos, seg, mask = self._tokens(z_post, actions, first)
+        h, ks, vs = self.transformer(tokens, mask, dropout_key)
+        prior = self._stats(self.prior_net(h))
+        post_states = {"deter": h, "stoch": z_post, **post}
+        prior_states = {"deter": h, "stoch": dists.sample(prior, None), **prior}
+        context = {
+            "k": ks, "v": vs,
+            "valid": seg == seg[:, -1:],  # observed steps of the last episode only
+            "stoch": z_post[:, -1],
+            "pos": pos[:, -1] + 1,
+        }
+        return post_states, prior_states, context
+
+    def imagine(self, context, actions, key=None):
+        t = self.cfg.tssm
+        B, K = actions.shape[:2]
+        L, H, Dh = t.layers, t.heads, t.head_dim
+        shared = context["k"].shape[0] == 1 and B != 1  # broadcast the observed history lazily
+        if not shared:
+            context = broadcast_context(context, B)
+        ck, cv, valid = context["k"], context["v"], context["valid"]
+        pos0 = jnp.broadcast_to(context["pos"], (B,))
+        z0 = jnp.broadcast_to(context["stoch"], (B,) + context["stoch"].shape[1:])
+        scale = 1.0 / math.sqrt(Dh)
+        slots = jnp.arange(K)
+
+        def step(carry, xs):
+            z, nk, nv = carry
+            a, eps, i = xs
+            x = self._token(z, a, pos0 + i)
+            for li, blk in enumerate(self.blocks):
+                q, k, v = blk.qkv(x)  # (B, H, Dh)
+                nk = nk.at[:, li, i].set(k)
+                nv = nv.at[:, li, i].set(v)
+                if shared:
+                    s_ctx = jnp.einsum("bhd,thd->bht", q, ck[0, li])
+                    m_ctx = valid[0][None, None, :]
+                else:
+                    s_ctx = jnp.einsum("bhd,bthd->bht", q, ck[:, li])
+                    m_ctx = valid[:, None, :]
+                s_new = jnp.einsum("bhd,bthd->bht", q, nk[:, li])
+                scores = jnp.concatenate([jnp.where(m_ctx, s_ctx, -1e30),
+                                          jnp.where((slots <= i)[None, None], s_new, -1e30)], -1) * scale
+                probs = jax.nn.softmax(scores, -1)
+                p_ctx, p_new = probs[..., : ck.shape[2]], probs[..., ck.shape[2]:]
+                if shared:
+                    attn = jnp.einsum("bht,thd->bhd", p_ctx, cv[0, li])
+                else:
+                    attn = jnp.einsum("bht,bthd->bhd", p_ctx, cv[:, li])
+                attn = attn + jnp.einsum("bht,bthd->bhd", p_new, nv[:, li])
+                x = blk.finish(x, attn, None)
+            prior = self._stats(self.prior_net(x))
+            z = dists.sample_with(prior, eps)
+            return (z, nk, nv), {"deter": x, "stoch": z, **prior}
+
+        buf = jnp.zeros((B, L, K, H, Dh))
+        eps = self._noise(key, (K, B))
+        _, states = jax.lax.scan(step, (z0, buf, buf), (jnp.swapaxes(actions, 0, 1), eps, slots))
+        return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), states)
+
+    def imagine_uncached(self, images, actions, is_first, future, key=None):
+        """Reference imagination without a cache: re-runs the whole token sequence each step (TransDreamer's
+        way). Uses the posterior mode for the observed steps and the same noise as :meth:`imagine`."""
+        B, T = images.shape[:2]
+        K = future.shape[1]
+        first = segment_starts(is_first)
+        post = self._stats(self.post_net(self.encoder(images)))
+        z_post = dists.sample(post, None)
+        tokens, pos, seg, _ = self._tokens(z_post, actions, first)
+        eps = self._noise(key, (K, B))
+        z, p = z_post[:, -1], pos[:, -1] + 1
+        seg_all = seg
+        out = []
+        for i in range(K):
+            tokens = jnp.concatenate([tokens, self._token(z, future[:, i], p + i)[:, None]], 1)
+            seg_all = jnp.concatenate([seg_all, seg[:, -1:]], 1)
+            n = tokens.shape[1]
+            causal = jnp.arange(n)[:, None] >= jnp.arange(n)[None, :]
+            mask = (seg_all[:, :, None] == seg_all[:, None, :]) & causal
+            h = self.transformer(tokens, mask)[0][:, -1]
+            prior = self._stats(self.prior_net(h))
+            z = dists.sample_with(prior, eps[i])
+            out.append({"deter": h, "stoch": z, **prior})
+        return jax.tree.map(lambda *xs: jnp.stack(xs, 1), *out)
