@@ -26,7 +26,7 @@ import numpy as np
 import warp as wp
 
 from clothwm.config import check
-from simcloth.topology import SpringTable, color_constraints, springs_rest
+from simcloth.topology import SpringTable, color_constraints, particle_spacing, springs_rest
 
 wp.config.quiet = True
 
@@ -43,10 +43,11 @@ class ClothConfig:
     stretch_compliance: float = 0.0  # m/N; 0 = as inextensible as the substeps allow
     bend_compliance: float = 2.0e-4  # m/N; resistance to folding (small = drapes like fabric)
     relaxation: float = 1.5  # Jacobi over-relaxation factor for the averaged constraint corrections
-    thickness: float = 0.0  # collision distance between particles (m); 0 = 0.6 x mean rest edge length
+    thickness: float = 0.0  # collision distance between particles (m); 0 = the particle spacing (as SoftGym: radius = spacing)
     table_friction: float = 0.75  # Coulomb coefficient against the table (SoftGym's dynamic friction)
     self_friction: float = 0.6  # Coulomb-like coefficient between touching cloth particles
     self_collision: bool = True
+    separation_speed: float = 1.0  # m/s: cap on how fast contacts (cloth-cloth, fingers) push particles out
     mass_per_area: float = 3.125  # kg/m^2 -> a 0.4 m towel weighs 0.5 kg as in the benchmark
     settle_speed: float = 0.06  # m/s: at rest below this for settle_steps control steps (SoftGym: 0.6 mm per 1/100 s)
     settle_steps: int = 10
@@ -67,6 +68,7 @@ class ClothConfig:
         check(self.settle_steps >= 1, "settle_steps", "must be >= 1")
         check(self.max_settle_steps >= 0, "max_settle_steps", "must be >= 0")
         check(self.max_speed > 0, "max_speed", "must be > 0")
+        check(self.separation_speed > 0, "separation_speed", "must be > 0")
 
 
 @wp.func
@@ -259,6 +261,7 @@ def _collide(
     k: int,
     a: float,
     thickness: float,
+    max_push: float,
     p_out: wp.array(dtype=wp.vec3),
 ):
     """Jacobi pass over contacts: cloth-cloth (hash grid), gripper fingers (one-way), table with friction."""
@@ -296,7 +299,13 @@ def _collide(
                             push = push - tang * (0.5 * wp.min(1.0, self_mu[e] * pen / tl))
                         ncontact += 1.0
         if ncontact > 0.0:
-            pi = pi + push / wp.max(1.0, ncontact * 0.5)
+            # Average over contacts and cap the separation per substep: resolving a deep overlap at once would
+            # turn into a velocity of pen / dt and launch the cloth.
+            push = push / ncontact
+            pl = wp.length(push)
+            if pl > max_push:
+                push = push * (max_push / pl)
+            pi = pi + push
 
     if fingers_on[e] != 0:
         t = _lerp_tip(tip, e, k, a)
@@ -310,12 +319,13 @@ def _collide(
             ey = finger_half[1] + r - wp.abs(q[1])
             ez = finger_half[2] + r - wp.abs(q[2])
             if ex > 0.0 and ey > 0.0 and ez > 0.0:
+                # out through the nearest face, at most max_push per substep (see self-collision)
                 if ex <= ey and ex <= ez:
-                    pi = pi + wp.vec3(wp.sign(q[0]) * ex, 0.0, 0.0)
+                    pi = pi + wp.vec3(wp.sign(q[0]) * wp.min(ex, max_push), 0.0, 0.0)
                 elif ey <= ez:
-                    pi = pi + wp.vec3(0.0, wp.sign(q[1]) * ey, 0.0)
+                    pi = pi + wp.vec3(0.0, wp.sign(q[1]) * wp.min(ey, max_push), 0.0)
                 else:
-                    pi = pi + wp.vec3(0.0, 0.0, wp.sign(q[2]) * ez)
+                    pi = pi + wp.vec3(0.0, 0.0, wp.sign(q[2]) * wp.min(ez, max_push))
 
     floor = 0.5 * h
     if pi[2] < floor:
@@ -456,8 +466,7 @@ class ClothSolver:
         self.device = wp.get_device(device)
         self.finger_half = wp.vec3(*map(float, finger_half))
         self.grasp_half = wp.vec3(*map(float, grasp_half))
-        mean_edge = float(np.mean(springs.rest[springs.kind == 0]))
-        self.thickness = cfg.thickness if cfg.thickness > 0 else 0.6 * mean_edge
+        self.thickness = cfg.thickness if cfg.thickness > 0 else particle_spacing(springs)
         dev = self.device
         self.rest_pos = wp.array(rest_positions.astype(np.float32), dtype=wp.vec3, device=dev)
         cons, self.colors = color_constraints(springs)
@@ -533,7 +542,7 @@ class ClothSolver:
         collide = wp.launch(_collide, dim=m, inputs=[x, self.p, self.shifted, self.rest_pos, self.attached, frozen,
                                                      pr["scale"], pr["table_mu"], pr["self_mu"], fingers_on, tip, gap,
                                                      self.finger_half, self.grid.id if use_grid else wp.uint64(0),
-                                                     int(use_grid), n, 0, 0.0, h],
+                                                     int(use_grid), n, 0, 0.0, h, cfg.separation_speed * sub_dt],
                             outputs=[self.p2], **rec)
         update = wp.launch(_update, dim=m, inputs=[x, self.p2, frozen, n, 1.0 / sub_dt],
                            outputs=[v, self.max_speed_env], **rec)

@@ -28,7 +28,7 @@ from simcloth.cloth import ClothConfig, ClothSolver
 from simcloth.gripper import Gripper, GripperConfig
 from simcloth.raster import TopDownRaster
 from simcloth.render import BOX_STRIDE, ClothRenderer, RenderConfig
-from simcloth.topology import build_springs, rest_geodesics
+from simcloth.topology import build_springs, particle_spacing, rest_geodesics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,10 +133,6 @@ class State:
     initial_coverage: jax.Array  # (E,) m²
 
 
-def _ffi_arrays(x):
-    return jnp.asarray(x, jnp.float32)
-
-
 class ClothEnv:
     """E cloths of one garment topology on one table, each with its own gripper."""
 
@@ -151,9 +147,14 @@ class ClothEnv:
         self.gripper = Gripper(cfg.gripper, num_envs=e)
         springs = build_springs(self.mesh.vertices, self.mesh.triangles)
         geo = rest_geodesics(self.mesh.vertices, self.mesh.triangles, flat_single_layer=self.is_towel)
-        # Grasp box: between the open fingers' inner faces, the fingers' width, from just below the tip up.
+        # Grasp box: between the open fingers' inner faces, the fingers' width, the fingers' height about the
+        # tip -- but never narrower than a particle spacing, so a coarse mesh can still be pinched.
         fh = self.gripper.finger_half_extents
-        grasp_half = np.array([0.5 * cfg.gripper.open_gap, fh[1], fh[2]], np.float32)
+        spacing = particle_spacing(springs)
+        # Vertically only the top layer is pinched: particles within 0.75 cloth thicknesses of the tip.
+        thickness = cfg.cloth.thickness if cfg.cloth.thickness > 0 else spacing
+        grasp_half = np.array([max(0.5 * cfg.gripper.open_gap, 0.75 * spacing), max(fh[1], 0.75 * spacing),
+                               0.75 * thickness], np.float32)
         self.solver = ClothSolver(self.mesh.vertices, springs, e, cfg.cloth, cfg.gripper.control_dt, fh,
                                   grasp_half, geo)
         self.thickness = self.solver.thickness
@@ -168,6 +169,8 @@ class ClothEnv:
         self._build_ffi()
         self._step_jit = jax.jit(self._step)
         self._reset_jit = jax.jit(self._reset)
+        self._render_frame_jit = jax.jit(
+            lambda params, x, boxes, size, ss: self._render(x, params, size, ss, boxes)["rgb"], static_argnums=(3, 4))
 
     # --- Warp entry points (called by JAX through the FFI) ----------------------------------------------
 
@@ -189,8 +192,9 @@ class ClothEnv:
             self._frozen.zero_()
             params = dict(scale=scale, inv_mass=inv_mass, stretch_alpha=stretch_alpha, bend_alpha=bend_alpha,
                           table_mu=table_mu, self_mu=self_mu)
+            hook = self._on_step
             solver.simulate(x_out, v_out, params, tip, gap, hold, active, attach_index, fingers_on, self._frozen,
-                            steps, grasped, on_step=self._on_step)
+                            steps, grasped, on_step=None if hook is None else (lambda k: hook(k, x_out)))
 
         def render(
             x: wp.array(dtype=wp.vec3), front: wp.array(dtype=wp.vec3), back: wp.array(dtype=wp.vec3),
@@ -244,37 +248,35 @@ class ClothEnv:
     # --- building blocks -----------------------------------------------------------------------------
 
     def _sample_params(self, key):
-        cfg, e = self.cfg.randomize, self.num_envs
-        ks = jax.random.split(key, 8)
-        u = lambda k, lo, hi: jax.random.uniform(k, (e,), minval=lo, maxval=hi)
+        """Physical and visual parameters of one env from its own key (vmapped over envs)."""
+        cfg = self.cfg.randomize
+        ks = jax.random.split(key, 7)
+        u = lambda k, lo, hi: jax.random.uniform(k, (), minval=lo, maxval=hi)
         scale = u(ks[0], *cfg.scale)
         mass = self.cfg.cloth.mass_per_area * u(ks[1], *cfg.mass) * self.mesh.area() * scale**2
         bend = self.cfg.cloth.bend_compliance * jnp.exp(u(ks[2], *np.log(cfg.bend_compliance)))
         if cfg.colors:
-            hsv = jax.random.uniform(ks[3], (e, 2, 3), minval=jnp.array([0.0, 0.3, 0.5]),
-                                     maxval=jnp.array([1.0, 0.9, 0.95]))
-            hsv = hsv.at[:, 1, 0].set(jnp.mod(hsv[:, 0, 0] + 0.5, 1.0))  # back hue opposite the front's
-            front, back = _hsv_to_rgb(hsv[:, 0]), _hsv_to_rgb(hsv[:, 1])
+            hsv = jax.random.uniform(ks[3], (2, 3), minval=jnp.array([0.0, 0.3, 0.5]), maxval=jnp.array([1.0, 0.9, 0.95]))
+            hsv = hsv.at[1, 0].set(jnp.mod(hsv[0, 0] + 0.5, 1.0))  # back hue opposite the front's
+            front, back = _hsv_to_rgb(hsv[0]), _hsv_to_rgb(hsv[1])
         else:
-            front = jnp.broadcast_to(jnp.asarray(cfg.front_color, jnp.float32), (e, 3))
-            back = jnp.broadcast_to(jnp.asarray(cfg.back_color, jnp.float32), (e, 3))
-        light0 = jnp.asarray(self.cfg.render.default_light())
+            front, back = jnp.asarray(cfg.front_color), jnp.asarray(cfg.back_color)
         if cfg.light:
-            d = jnp.concatenate([jax.random.uniform(ks[4], (e, 2), minval=-0.6, maxval=0.6), jnp.ones((e, 1))], 1)
-            d = d / jnp.linalg.norm(d, axis=1, keepdims=True)
-            light = jnp.concatenate([d, u(ks[5], 0.45, 0.85)[:, None]], 1)
+            d = jnp.concatenate([jax.random.uniform(ks[4], (2,), minval=-0.6, maxval=0.6), jnp.ones((1,))])
+            light = jnp.concatenate([d / jnp.linalg.norm(d), u(ks[5], 0.45, 0.85)[None]])
         else:
-            light = jnp.broadcast_to(light0, (e, 4))
+            light = jnp.asarray(self.cfg.render.default_light())
+        f32 = lambda a: jnp.asarray(a, jnp.float32)
         return {
-            "scale": scale.astype(jnp.float32),
-            "inv_mass": (self.num_particles / mass).astype(jnp.float32),
-            "stretch_alpha": jnp.full((e,), self.cfg.cloth.stretch_compliance, jnp.float32),
-            "bend_alpha": bend.astype(jnp.float32),
-            "table_mu": u(ks[6], *cfg.table_friction).astype(jnp.float32),
-            "self_mu": jnp.full((e,), self.cfg.cloth.self_friction, jnp.float32),
-            "front_color": front.astype(jnp.float32),
-            "back_color": back.astype(jnp.float32),
-            "light": light.astype(jnp.float32),
+            "scale": f32(scale),
+            "inv_mass": f32(self.num_particles / mass),
+            "stretch_alpha": f32(self.cfg.cloth.stretch_compliance),
+            "bend_alpha": f32(bend),
+            "table_mu": f32(u(ks[6], *cfg.table_friction)),
+            "self_mu": f32(self.cfg.cloth.self_friction),
+            "front_color": f32(front),
+            "back_color": f32(back),
+            "light": f32(light),
         }
 
     def flat_positions(self, params) -> jax.Array:
@@ -283,36 +285,33 @@ class ClothEnv:
         base = v * params["scale"][:, None, None]
         return base + jnp.array([0.0, 0.0, 0.5 * self.thickness]) * params["scale"][:, None, None]
 
-    def _crumple_trajectory(self, key, x0, flat_mask):
-        cfg, e, dt = self.cfg.crumple, self.num_envs, self.cfg.gripper.control_dt
+    def _crumple_trajectory(self, key, x0, flat):
+        """One env's lift-and-drop: a single particle is lifted, held, then let go (no fingers)."""
+        cfg, dt = self.cfg.crumple, self.cfg.gripper.control_dt
         lift_steps = int(math.ceil(cfg.lift_height[1] / (cfg.lift_speed * dt)))
-        hold_steps = int(round(cfg.hold_time / dt))
-        t = lift_steps + hold_steps + 2
+        t = lift_steps + int(round(cfg.hold_time / dt)) + 2
         k1, k2 = jax.random.split(key)
-        idx = jax.random.randint(k1, (e,), 0, self.num_particles)
-        height = jax.random.uniform(k2, (e,), minval=cfg.lift_height[0], maxval=cfg.lift_height[1])
-        start = jnp.take_along_axis(x0, idx[:, None, None], axis=1)[:, 0]
-        k = jnp.arange(t, dtype=jnp.float32)
-        rise = jnp.minimum(k[None, :] * cfg.lift_speed * dt, height[:, None])
-        tip = start[:, None, :] + jnp.stack([jnp.zeros_like(rise), jnp.zeros_like(rise), rise], -1)
-        steps = jnp.arange(t)[None, :]
-        holding = (steps >= 1) & (steps < t - 1) & ~flat_mask[:, None]
-        traj = {"tip": tip, "gap": jnp.zeros((e, t)), "holding": holding, "active": holding}
-        return traj, jnp.where(flat_mask, -1, idx)
+        idx = jax.random.randint(k1, (), 0, self.num_particles)
+        height = jax.random.uniform(k2, (), minval=cfg.lift_height[0], maxval=cfg.lift_height[1])
+        # the particle is attached at step 1 (offset 0), then rises
+        rise = jnp.minimum(jnp.maximum(jnp.arange(t, dtype=jnp.float32) - 1.0, 0.0) * cfg.lift_speed * dt, height)
+        tip = x0[idx] + jnp.stack([jnp.zeros_like(rise), jnp.zeros_like(rise), rise], -1)
+        steps = jnp.arange(t)
+        holding = (steps >= 1) & (steps < t - 1) & ~flat
+        traj = {"tip": tip, "gap": jnp.zeros((t,)), "holding": holding, "active": holding}
+        return traj, jnp.where(flat, -1, idx)
 
     def _place(self, key, x):
-        """Random rotation about z and placement of the centroid (REFERENCE §1: re-centre after crumpling)."""
-        cfg, e = self.cfg.crumple, self.num_envs
+        """One env's random rotation about z and placement of the centroid (REFERENCE §1: re-centre)."""
+        cfg = self.cfg.crumple
         k1, k2, k3 = jax.random.split(key, 3)
-        theta = jax.random.uniform(k1, (e,), maxval=2 * jnp.pi) if cfg.rotate else jnp.zeros((e,))
-        r = cfg.placement_radius * jnp.sqrt(jax.random.uniform(k2, (e,)))
-        phi = jax.random.uniform(k3, (e,), maxval=2 * jnp.pi)
-        target = jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi)], -1)
-        c = x[..., :2].mean(axis=1)
-        cs, sn = jnp.cos(theta)[:, None], jnp.sin(theta)[:, None]
-        rel = x[..., :2] - c[:, None, :]
-        xy = jnp.stack([cs * rel[..., 0] - sn * rel[..., 1], sn * rel[..., 0] + cs * rel[..., 1]], -1)
-        return jnp.concatenate([xy + target[:, None, :], x[..., 2:]], -1)
+        theta = jax.random.uniform(k1, (), maxval=2 * jnp.pi) if cfg.rotate else 0.0
+        r = cfg.placement_radius * jnp.sqrt(jax.random.uniform(k2, ()))
+        phi = jax.random.uniform(k3, (), maxval=2 * jnp.pi)
+        c = x[:, :2].mean(axis=0)
+        rot = jnp.array([[jnp.cos(theta), -jnp.sin(theta)], [jnp.sin(theta), jnp.cos(theta)]])
+        xy = (x[:, :2] - c) @ rot.T + r * jnp.array([jnp.cos(phi), jnp.sin(phi)])
+        return jnp.concatenate([xy, x[:, 2:]], -1)
 
     def _metrics(self, x, params, flat_coverage, initial_coverage):
         occ, height = self._rasterize(x)
@@ -336,20 +335,30 @@ class ClothEnv:
     # --- public API ------------------------------------------------------------------------------------
 
     def reset(self, key: jax.Array, flat: jax.Array | None = None) -> State:
-        """New episode per env: flat, or crumpled by lift-and-drop; ``flat`` (E,) bool overrides ``init``."""
+        """New episode per env: flat, or crumpled by lift-and-drop; ``flat`` (E,) bool overrides ``init``.
+
+        ``key`` is one key (split into one per env) or an (E,) array of per-env keys; env e's episode depends
+        only on its own key, so a batch equals its envs reset one by one.
+        """
+        keys = jnp.asarray(key)
+        if not jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+            keys = jax.random.wrap_key_data(keys.astype(jnp.uint32))  # legacy uint32 keys
+        if keys.shape == ():
+            keys = jax.random.split(keys, self.num_envs)
+        if keys.shape != (self.num_envs,):
+            raise ValueError(f"key must be one key or {self.num_envs} keys, got shape {keys.shape}")
         if flat is None:
             flat = jnp.full((self.num_envs,), self.cfg.init == "flat")
-        return self._reset_jit(key, jnp.asarray(flat, bool))
+        return self._reset_jit(keys, jnp.asarray(flat, bool))
 
-    def _reset(self, key, flat):
+    def _reset(self, keys, flat):
         e = self.num_envs
-        k_params, k_crumple, k_place = jax.random.split(key, 3)
-        params = self._sample_params(k_params)
+        sub = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
+        params = jax.vmap(self._sample_params)(sub[:, 0])
         x0 = self.flat_positions(params)
-        v0 = jnp.zeros_like(x0)
-        traj, attach = self._crumple_trajectory(k_crumple, x0, flat)
-        x, v, steps, _ = self._simulate(x0, v0, params, traj, attach, jnp.zeros((e,), jnp.int32))
-        x = self._place(k_place, x)
+        traj, attach = jax.vmap(self._crumple_trajectory)(sub[:, 1], x0, flat)
+        x, v, steps, _ = self._simulate(x0, jnp.zeros_like(x0), params, traj, attach, jnp.zeros((e,), jnp.int32))
+        x = jax.vmap(self._place)(sub[:, 2], x)
         goal = self._observe(x0, params)
         occ0, _ = self._rasterize(x0)
         flat_cov = occ0.astype(bool).sum(axis=(1, 2)).astype(jnp.float32) * self.raster.cell_area
@@ -424,6 +433,40 @@ class ClothEnv:
         """(E, size, size, 3) uint8 frames at video resolution, with the gripper drawn."""
         boxes = self.gripper_boxes(state.info["gripper_tip"], state.info["gripper_gap"]) if gripper else None
         return self._render(state.x, state.params, size, supersample, boxes)["rgb"]
+
+    def step_with_frames(self, state: State, actions, every: int = 2) -> tuple[State, dict[str, np.ndarray]]:
+        """``step`` that also records the cloth and jaw every ``every`` control steps, for videos.
+
+        Returns the new state and ``positions`` (F, E, N, 3), ``tip`` (F, E, 3), ``gap`` (F, E) as NumPy arrays.
+        Not jit-able (it records from the host); envs that settled early keep their final pose.
+        """
+        actions = jnp.asarray(actions, jnp.float32)
+        check_actions(np.asarray(actions))
+        frames: list[tuple[int, np.ndarray]] = []
+
+        def record(k, x):
+            if k % every == 0:
+                frames.append((k, x.numpy().reshape(self.num_envs, self.num_particles, 3).copy()))
+
+        self._on_step = record
+        try:
+            new = self.step(state, actions)
+            jax.block_until_ready(new.x)
+        finally:
+            self._on_step = None
+        _, _, traj = jax.jit(self._plan)(state, actions)
+        tip, gap = np.asarray(traj.tip), np.asarray(traj.gap)
+        ks = np.minimum([k for k, _ in frames], tip.shape[1] - 1)
+        return new, {
+            "positions": np.stack([f for _, f in frames]),
+            "tip": tip[:, ks].transpose(1, 0, 2),
+            "gap": gap[:, ks].T,
+        }
+
+    def render_frame(self, params, positions, tip=None, gap=None, size: int = 512, supersample: int = 2):
+        """Render given cloth ``positions`` (E, N, 3) (and the jaw at ``tip``/``gap``) with the env's colours."""
+        boxes = None if tip is None else self.gripper_boxes(jnp.asarray(tip), jnp.asarray(gap))
+        return self._render_frame_jit(params, jnp.asarray(positions, jnp.float32), boxes, size, supersample)
 
     def gripper_boxes(self, tip, gap):
         centres, half = self.gripper.draw_boxes(tip, gap)

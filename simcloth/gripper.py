@@ -63,7 +63,7 @@ class GripperConfig:
 
     control_dt: float = 0.02  # s per control step (the cloth interpolates the jaw between steps)
     mj_substeps: int = 4  # MuJoCo steps per control step (5 ms: servo w * dt = 0.75)
-    approach_height: float = 0.10  # start height above the pick point (raised to the lift height if lower)
+    approach_height: float = 0.10  # start tip height, over the pick point (raised to the lift height if lower)
     grasp_depth: float = 0.003  # how far below the local cloth surface the tip goes (see Gripper.grasp_height)
     min_grasp_z: float = 0.0  # grasp heights are clamped to [min_grasp_z, max_grasp_z]
     max_grasp_z: float = 0.08
@@ -71,9 +71,9 @@ class GripperConfig:
     lift_clearance: float = 0.03  # ... but at least this far above the grasp height
     place_height: float = 0.02  # the jaw opens at this height above the place point
     retreat_height: float = 0.10  # and then rises to this height
-    loaded_speed: float = 0.3  # m/s cap while holding cloth
+    loaded_speed: float = 0.5  # m/s cap while holding cloth
     empty_speed: float = 0.5  # m/s cap while empty
-    vertical_speed: float = 0.2  # m/s cap on any vertical move (descend, lift, lower, retreat)
+    vertical_speed: float = 0.3  # m/s cap on any vertical move (descend, lift, lower, retreat)
     open_gap: float = 0.04  # jaw gap (between the fingers' inner faces) when open; <= the model's max opening
     closed_gap: float = 0.004  # jaw gap when closed on cloth (about one cloth thickness)
     close_steps: int = 5  # control steps the jaw takes to close
@@ -276,7 +276,7 @@ class Gripper:
             from mujoco import rollout as mj_rollout
 
             # Auto: a pool only pays off with enough envs per thread (measured: 8 envs on 2 threads ran slower
-            # than on the calling thread, 64 ran 2.4x faster).
+            # than on the calling thread, 64 ran up to 2.4x faster).
             threads = cfg.threads or min(_cpu_count(), self.num_envs // _ENVS_PER_THREAD)
             threads = threads if threads > 1 else 0  # 0: run on the calling thread, no pool
             self._pool = mj_rollout.Rollout(nthread=threads)

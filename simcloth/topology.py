@@ -154,3 +154,8 @@ def rest_geodesics(vertices: np.ndarray, triangles: np.ndarray, flat_single_laye
     n = len(v)
     graph = sp.coo_matrix((w, (pairs[:, 0], pairs[:, 1])), shape=(n, n)).tocsr()
     return dijkstra(graph, directed=False).astype(np.float32)
+
+
+def particle_spacing(springs: SpringTable) -> float:
+    """Typical distance between neighbouring particles: the median stretch rest length (grid lines on towels)."""
+    return float(np.median(springs.rest[(springs.neighbor >= 0) & (springs.kind == STRETCH)]))

@@ -1,0 +1,225 @@
+"""simcloth physics and env behaviour on tiny towels (CPU)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import warp as wp
+
+import simcloth
+from simcloth.cloth import ClothConfig, ClothSolver
+from simcloth.garments import make_garment
+from simcloth.topology import STRETCH, build_springs, rest_geodesics
+
+RES = 16  # particles per side of the test towel
+
+
+def _solver_case(res=RES, height=0.0, self_collision=True, **cloth):
+    mesh = make_garment("towel", resolution=res)
+    springs = build_springs(mesh.vertices, mesh.triangles)
+    cfg = ClothConfig(self_collision=self_collision, **cloth)
+    fh = np.array([0.005, 0.01, 0.02], np.float32)
+    solver = ClothSolver(mesh.vertices, springs, 1, cfg, 0.02, fh, fh, rest_geodesics(mesh.vertices, mesh.triangles, True))
+    n = mesh.num_particles
+    x = wp.array(mesh.vertices + np.array([0, 0, solver.thickness / 2 + height], np.float32), dtype=wp.vec3)
+    mass = cfg.mass_per_area * mesh.area()
+    one = lambda val: wp.array(np.array([val], np.float32), dtype=float)
+    params = dict(scale=one(1.0), inv_mass=one(n / mass), stretch_alpha=one(cfg.stretch_compliance),
+                  bend_alpha=one(cfg.bend_compliance), table_mu=one(0.75), self_mu=one(cfg.self_friction))
+    return mesh, springs, solver, x, wp.zeros(n, dtype=wp.vec3), params
+
+
+def _run(solver, x, v, params, tip, hold, on_step=None, active=None):
+    t = tip.shape[1]
+    args = dict(
+        tip=wp.array(tip.astype(np.float32), dtype=wp.vec3),
+        gap=wp.zeros((1, t), dtype=float),
+        hold=wp.array(hold.astype(np.int32), dtype=wp.int32),
+        active=wp.array((hold if active is None else active).astype(np.int32), dtype=wp.int32),
+    )
+    frozen, steps, grasped = (wp.zeros(1, dtype=wp.int32) for _ in range(3))
+    solver.simulate(x, v, params, args["tip"], args["gap"], args["hold"], args["active"],
+                    wp.array(np.array([0], np.int32), dtype=wp.int32), wp.zeros(1, dtype=wp.int32),
+                    frozen, steps, grasped, on_step=on_step)
+    return int(steps.numpy()[0]), int(grasped.numpy()[0])
+
+
+def test_free_fall_matches_half_g_t_squared():
+    _, _, solver, x, v, params = _solver_case(height=1.0, self_collision=False, damping=0.0, max_settle_steps=20)
+    z0 = x.numpy()[:, 2].mean()
+    steps, _ = _run(solver, x, v, params, np.zeros((1, 2, 3)), np.zeros((1, 2)))
+    t = steps * 0.02
+    drop = z0 - x.numpy()[:, 2].mean()
+    assert steps == 20  # no primitive: 20 settle steps, never at rest while falling
+    assert drop == pytest.approx(0.5 * 9.81 * t**2, rel=0.02)
+
+
+def test_flat_towel_left_alone_stays_flat():
+    mesh, _, solver, x, v, params = _solver_case(height=0.02, max_settle_steps=100, settle_steps=1000)
+    energy = []
+    _run(solver, x, v, params, np.zeros((1, 2, 3)), np.zeros((1, 2)),
+         on_step=lambda k: energy.append(float((v.numpy() ** 2).sum())))
+    p = x.numpy()
+    assert len(energy) == 100  # 2 s
+    assert max(energy) > 0 and energy[-1] < 1e-3 * max(energy)
+    assert p[:, 2].min() >= 0.0
+    assert np.ptp(p[:, 2]) < 1e-3
+    span = np.ptp(p[:, :2], axis=0)
+    assert np.all(span >= 0.99 * np.ptp(mesh.vertices[:, :2], axis=0))
+
+
+def test_towel_hung_by_one_corner_stretches_no_spring_over_10_percent():
+    mesh, springs, solver, x, v, params = _solver_case(res=24, max_settle_steps=0)
+    corner = mesh.keypoints["corner_00"]
+    t = 75  # 1.5 s hanging
+    start = x.numpy()[corner]
+    tip = np.repeat((start + np.array([0, 0, 0.6]))[None, None], t, axis=1)
+    tip[0, :12, 2] = start[2] + np.concatenate([[0.0, 0.0], np.linspace(0.06, 0.6, 10)])
+    hold = np.ones((1, t))
+    hold[0, 0] = 0
+    steps, grasped = _run(solver, x, v, params, tip, hold, active=np.ones((1, t)))
+    assert grasped == 1
+    p = x.numpy()
+    i = np.repeat(np.arange(mesh.num_particles), springs.max_degree)
+    j = springs.neighbor.ravel()
+    keep = (j >= 0) & (springs.kind.ravel() == STRETCH)
+    strain = np.linalg.norm(p[i[keep]] - p[j[keep]], axis=1) / springs.rest.ravel()[keep] - 1.0
+    assert p[:, 2].min() > 0.02  # hanging free of the table (the diagonal is 0.57 m)
+    assert strain.max() < 0.10
+
+
+@pytest.fixture(scope="module")
+def flat_env():
+    return simcloth.make_env("towel", num_envs=1, init="flat", garment_params={"resolution": RES},
+                             crumple={"rotate": False, "placement_radius": 0.0})
+
+
+def _uv(env, point):
+    return np.asarray(env.camera.point_to_uv(jnp.asarray(point)))
+
+
+def test_fold_diagonal_then_unfold(flat_env):
+    env = flat_env
+    s = env.reset(jax.random.key(0))
+    assert float(s.metrics["nc"][0]) > 0.99
+    kp = env.mesh.keypoints
+    x = np.asarray(s.x[0])
+    c00, c11 = x[kp["corner_00"]], x[kp["corner_11"]]
+    inward = 0.02 * (c11 - c00) / np.linalg.norm(c11 - c00)
+    action = np.concatenate([_uv(env, c00 + inward), _uv(env, c11)])[None]
+    s = env.step(s, action)
+    nc_folded = float(s.metrics["nc"][0])
+    assert int(s.info["grasped"][0]) > 0
+    assert 0.45 <= nc_folded <= 0.6
+    # layers do not interpenetrate: seen from above, the folded flap (its back side) hides the lower half's front
+    rgb = np.asarray(s.obs["rgb"][0]).astype(int)
+    cloth = np.asarray(s.obs["mask"][0]).astype(bool)
+    front_visible = (rgb[..., 0] > rgb[..., 2]) & cloth
+    assert front_visible.sum() < 0.15 * cloth.sum()
+    # unfold: pick the folded corner where it now lies and put it back
+    corner_now = np.asarray(s.x[0, kp["corner_00"]])
+    action = np.concatenate([_uv(env, corner_now - inward), _uv(env, c00)])[None]
+    s = env.step(s, action)
+    assert float(s.metrics["nc"][0]) > 0.95
+
+
+def _material_point(x, triangles, xy):
+    """Triangle and barycentric weights of the cloth point above table point ``xy`` (flat cloth)."""
+    a, b, c = (x[triangles[:, k], :2] for k in range(3))
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    l1 = ((xy[0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (xy[1] - a[:, 1])) / det
+    l2 = ((b[:, 0] - a[:, 0]) * (xy[1] - a[:, 1]) - (xy[0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / det
+    w = np.stack([1 - l1 - l2, l1, l2], 1)
+    t = int(np.nonzero(np.all(w >= -1e-6, axis=1))[0][0])
+    return triangles[t], w[t]
+
+
+def test_pick_at_pixel_lands_at_that_pixels_table_point(flat_env):
+    env = flat_env
+    s = env.reset(jax.random.key(1))
+    size = env.cfg.image_size
+    pick_pix = np.array([size // 2 - 3, size // 2 + 2])
+    place_pix = np.array([size // 2 + 6, size // 2 - 4])
+    pick_uv, place_uv = (np.asarray(env.camera.pixel_to_uv(p, size)) for p in (pick_pix, place_pix))
+    tri, w = _material_point(np.asarray(s.x[0]), np.asarray(env.mesh.triangles),
+                             np.asarray(env.camera.uv_to_table(jnp.asarray(pick_uv)))[:2])
+    s = env.step(s, np.concatenate([pick_uv, place_uv])[None])
+    assert int(s.info["grasped"][0]) > 0
+    landed = (np.asarray(s.x[0])[tri] * w[:, None]).sum(axis=0)
+    target = np.asarray(env.camera.uv_to_table(jnp.asarray(place_uv)))[:2]
+    half_pixel = env.camera.table_half_extent() / size
+    assert np.linalg.norm(landed[:2] - target) < half_pixel
+    assert tuple(np.asarray(env.camera.uv_to_pixel(env.camera.point_to_uv(jnp.asarray(landed)), size))) == tuple(place_pix)
+
+
+@pytest.fixture(scope="module")
+def batch_env():
+    return simcloth.make_env("towel", num_envs=3, garment_params={"resolution": 12})
+
+
+@pytest.fixture(scope="module")
+def single_env():
+    return simcloth.make_env("towel", num_envs=1, garment_params={"resolution": 12})
+
+
+def test_crumpling_varies_across_seeds(batch_env):
+    s = batch_env.reset(jax.random.key(3))
+    nc = np.asarray(s.metrics["nc"])
+    assert nc.mean() < 0.95
+    assert np.ptp(nc) > 0.02
+    assert np.all(np.asarray(s.obs["mask"]).sum(axis=(1, 2)) > 0)
+
+
+def test_same_key_and_actions_give_identical_observations(batch_env):
+    actions = np.array([[0.1, -0.1, 0.3, 0.2], [0.0, 0.0, -0.2, 0.1], [-0.1, 0.05, 0.1, -0.3]], np.float32)
+    a = batch_env.step(batch_env.reset(jax.random.key(7)), actions)
+    b = batch_env.step(batch_env.reset(jax.random.key(7)), actions)
+    for k in ("rgb", "depth", "mask"):
+        np.testing.assert_array_equal(np.asarray(a.obs[k]), np.asarray(b.obs[k]))
+    np.testing.assert_array_equal(np.asarray(a.x), np.asarray(b.x))
+
+
+def test_batch_equals_envs_one_by_one(batch_env, single_env):
+    keys = jax.random.split(jax.random.key(11), 3)
+    actions = np.array([[0.05, 0.0, 0.3, 0.2], [0.0, 0.05, -0.2, 0.1], [-0.05, 0.0, 0.1, -0.3]], np.float32)
+    batch = batch_env.step(batch_env.reset(keys), actions)
+    for e in range(3):
+        one = single_env.step(single_env.reset(keys[e : e + 1]), actions[e : e + 1])
+        np.testing.assert_array_equal(np.asarray(batch.x[e]), np.asarray(one.x[0]))
+        np.testing.assert_array_equal(np.asarray(batch.obs["rgb"][e]), np.asarray(one.obs["rgb"][0]))
+        assert float(batch.metrics["nc"][e]) == float(one.metrics["nc"][0])
+
+
+def test_nan_action_raises_and_out_of_range_is_clipped_and_flagged(single_env):
+    s = single_env.reset(jax.random.key(0))
+    with pytest.raises(ValueError, match="not finite"):
+        single_env.step(s, np.array([[0.0, np.nan, 0.1, 0.1]], np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        single_env.step(s, np.zeros((2, 4), np.float32))
+    s2 = single_env.step(s, np.array([[0.0, 0.0, 3.0, -0.2]], np.float32))
+    assert bool(s2.info["clipped"][0])
+    assert np.all(np.isfinite(np.asarray(s2.x)))
+    assert float(s2.metrics["reward"][0]) == -0.5  # max |a| > 0.7
+
+
+def test_jit_step_runs(single_env):
+    s = single_env.reset(jax.random.key(2))
+    s2 = jax.jit(single_env.step)(s, jnp.array([[0.0, 0.0, 0.2, 0.2]]))
+    assert int(s2.info["step"][0]) == 1
+    assert s2.obs["rgb"].shape == (1, 64, 64, 3) and s2.obs["rgb"].dtype == jnp.uint8
+    frames = single_env.render(s2, size=96)
+    assert frames.shape == (1, 96, 96, 3) and frames.dtype == jnp.uint8
+
+
+@pytest.mark.slow
+def test_200_random_actions_stay_finite_and_bounded():
+    env = simcloth.make_env("towel", num_envs=8, garment_params={"resolution": 8})
+    s = env.reset(jax.random.key(5))
+    key = jax.random.key(6)
+    for _ in range(25):  # 8 envs x 25 steps = 200 actions, some outside [-1, 1]
+        key, k = jax.random.split(key)
+        s = env.step(s, jax.random.uniform(k, (8, 4), minval=-1.2, maxval=1.2))
+        x = np.asarray(s.x)
+        assert np.all(np.isfinite(x))
+        assert np.abs(x[..., :2]).max() < 1.5 and x[..., 2].min() >= 0.0 and x[..., 2].max() < 0.5
+        assert np.all(np.isfinite(np.asarray(s.obs["depth"])))
