@@ -5,6 +5,10 @@
     state = env.step(state, actions)          # (num_envs, 4) in [-1, 1]: one pick-and-place each
 """
 
+import warp as _wp
+
+_wp.config.log_level = _wp.LOG_WARNING  # keep stdout clean (JSON benchmarks, CLIs); warnings still show
+
 from simcloth.env import ClothEnv, EnvConfig, State, env_config, make_env
 from simcloth.garments import KINDS
 

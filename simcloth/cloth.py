@@ -28,7 +28,6 @@ import warp as wp
 from clothwm.config import check
 from simcloth.topology import SpringTable, color_constraints, particle_spacing, springs_rest
 
-wp.config.quiet = True
 
 ENV_SPACING = 4.0  # metres between env tiles in the hash grid (cloth stays within a couple of metres of its origin)
 
@@ -262,6 +261,7 @@ def _collide(
     a: float,
     thickness: float,
     max_push: float,
+    layer_dz: float,
     p_out: wp.array(dtype=wp.vec3),
 ):
     """Jacobi pass over contacts: cloth-cloth (hash grid), gripper fingers (one-way), table with friction."""
@@ -286,8 +286,11 @@ def _collide(
                 d = p[i] - p[j]
                 dist = wp.length(d)
                 if dist < h and dist > 1.0e-9:
-                    # pairs that are this close in the rest pose are neighbours, not contacts
-                    if wp.length(rest_pos[li] - rest_pos[j - e * n]) * s_e > 1.5 * h:
+                    # pairs this close in the rest pose are neighbours, not contacts -- unless they lie on
+                    # different layers of a garment (front vs back), which must never pass through each other
+                    dr = rest_pos[li] - rest_pos[j - e * n]
+                    far = wp.sqrt(dr[0] * dr[0] + dr[1] * dr[1]) * s_e > 1.5 * h
+                    if far or wp.abs(dr[2]) > layer_dz:
                         nrm = d / dist
                         pen = h - dist
                         push = push + nrm * (0.5 * pen)
@@ -469,6 +472,10 @@ class ClothSolver:
         self.thickness = cfg.thickness if cfg.thickness > 0 else particle_spacing(springs)
         dev = self.device
         self.rest_pos = wp.array(rest_positions.astype(np.float32), dtype=wp.vec3, device=dev)
+        # Two-layer garments rest with their layers apart in z; pairs farther apart than this in z are on
+        # different layers (towels: 0, every pair is on the one layer).
+        z = rest_positions[:, 2]
+        self.layer_dz = float(0.75 * (z.max() - z.min())) if z.max() - z.min() > 1e-9 else 1.0e9
         cons, self.colors = color_constraints(springs)
         self.ci = wp.array(cons[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
         self.cj = wp.array(cons[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
@@ -542,7 +549,8 @@ class ClothSolver:
         collide = wp.launch(_collide, dim=m, inputs=[x, self.p, self.shifted, self.rest_pos, self.attached, frozen,
                                                      pr["scale"], pr["table_mu"], pr["self_mu"], fingers_on, tip, gap,
                                                      self.finger_half, self.grid.id if use_grid else wp.uint64(0),
-                                                     int(use_grid), n, 0, 0.0, h, cfg.separation_speed * sub_dt],
+                                                     int(use_grid), n, 0, 0.0, h, cfg.separation_speed * sub_dt,
+                                                     self.layer_dz],
                             outputs=[self.p2], **rec)
         update = wp.launch(_update, dim=m, inputs=[x, self.p2, frozen, n, 1.0 / sub_dt],
                            outputs=[v, self.max_speed_env], **rec)

@@ -140,7 +140,11 @@ class ClothEnv:
         self.cfg = cfg
         e = cfg.num_envs
         self.num_envs = e
-        self.mesh = garments.make_garment(cfg.garment, {**garments.default_params(cfg.garment), **cfg.garment_params})
+        params = {**garments.default_params(cfg.garment), **cfg.garment_params}
+        if "layer_gap" in params and "layer_gap" not in cfg.garment_params:
+            # the layers rest one collision thickness (= the particle spacing) apart, so contacts and springs agree
+            params["layer_gap"] = params["spacing"]
+        self.mesh = garments.make_garment(cfg.garment, params)
         self.num_particles = n = self.mesh.num_particles
         self.is_towel = cfg.garment in ("towel", "rect")
         self.camera = Camera(cfg.camera)
@@ -211,9 +215,12 @@ class ClothEnv:
             raster.rasterize(x, occupancy, height)
 
         self._on_step = None
-        self._sim_ffi = wp.jax_callable(simulate, num_outputs=4)
-        self._render_ffi = wp.jax_callable(render, num_outputs=3)
-        self._raster_ffi = wp.jax_callable(rasterize, num_outputs=2)
+        # No CUDA graph capture: the solver reads back per-env "settled" flags every control step and rebuilds
+        # the hash grid, neither of which may happen inside a captured graph.
+        none = wp.JaxCallableGraphMode.NONE
+        self._sim_ffi = wp.jax_callable(simulate, num_outputs=4, graph_mode=none)
+        self._render_ffi = wp.jax_callable(render, num_outputs=3, graph_mode=none)
+        self._raster_ffi = wp.jax_callable(rasterize, num_outputs=2, graph_mode=none)
 
     def _simulate(self, state_x, state_v, params, traj, attach_index, fingers_on):
         e, n = self.num_envs, self.num_particles
@@ -349,7 +356,9 @@ class ClothEnv:
             raise ValueError(f"key must be one key or {self.num_envs} keys, got shape {keys.shape}")
         if flat is None:
             flat = jnp.full((self.num_envs,), self.cfg.init == "flat")
-        return self._reset_jit(keys, jnp.asarray(flat, bool))
+        # Block: the Warp callbacks hold the GIL-bound host thread anyway, and an unfinished callback at
+        # interpreter exit would deadlock XLA's thread-pool shutdown.
+        return jax.block_until_ready(self._reset_jit(keys, jnp.asarray(flat, bool)))
 
     def _reset(self, keys, flat):
         e = self.num_envs
@@ -386,7 +395,7 @@ class ClothEnv:
             raise ValueError(f"actions must have shape ({self.num_envs}, 4), got {actions.shape}")
         if not isinstance(actions, jax.core.Tracer):
             check_actions(np.asarray(actions))
-            return self._step_jit(state, actions)
+            return jax.block_until_ready(self._step_jit(state, actions))
         jax.debug.callback(check_actions, actions)
         return self._step(state, actions)
 

@@ -56,9 +56,9 @@ class GripperConfig:
 
     Heights are tip heights above the table (the tip is the bottom centre of the jaw). Speeds are caps on the
     tool's speed; a segment moves at the lowest cap that applies to it. At control_dt = 0.02 s the defaults are
-    6 mm per control step loaded (about one particle spacing of the 64 x 64, 0.4 m towel, so the fingers never
-    skip a particle row between control steps), 10 mm empty and 4 mm vertically. The benchmark (REFERENCE §1)
-    moved 50-100 mm per control step; that drags a real towel at several m/s, so we move at robot-arm speeds.
+    10 mm per control step loaded (the cloth substeps interpolate the jaw, 16 substeps = 0.6 mm each), 10 mm
+    empty and 6 mm vertically. The benchmark (REFERENCE §1) moved 50-100 mm per control step; that drags a real
+    towel at several m/s, so we move at robot-arm speeds, as fast as keeps the simulation cheap.
     """
 
     control_dt: float = 0.02  # s per control step (the cloth interpolates the jaw between steps)

@@ -96,7 +96,7 @@ def test_tracking_during_carry(run):
     for e in range(6):
         carry = slice(p.bounds[e, SEG["carry"]], p.bounds[e, SEG["lower"]] + 1)
         err = np.linalg.norm(traj.tip[e, carry] - p.targets[e, carry, :3], axis=-1)
-        assert err.max() < 5e-3  # the servos trail by ~3.5 mm at 0.3 m/s
+        assert err.max() < 0.02 * CFG.loaded_speed  # the servos trail by ~12 ms x speed (~6 mm at 0.5 m/s)
     # the lag is real (the check above is not vacuous) for the long diagonal
     carry = slice(p.bounds[4, SEG["carry"]], p.bounds[4, SEG["lower"]])
     assert np.linalg.norm(traj.tip[4, carry] - p.targets[4, carry, :3], axis=-1).max() > 1e-3

@@ -9,7 +9,7 @@ from simcloth.camera import Camera, CameraConfig
 from simcloth.raster import TopDownRaster
 from simcloth.render import BOX_STRIDE, ClothRenderer, RenderConfig, pack_boxes
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING
 
 FRONT = (0.8, 0.2, 0.2)
 BACK = (0.2, 0.2, 0.8)
