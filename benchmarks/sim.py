@@ -21,6 +21,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import yaml
 
 import simcloth
 
@@ -47,9 +48,10 @@ def actions_on_cloth(env, state, key):
     return jnp.clip(jnp.concatenate([pick, place], -1), -0.69, 0.69)
 
 
-def bench(name: str, num_envs: int, self_collision: bool, repeats: int, render_size: int) -> dict:
+def bench(name: str, num_envs: int, self_collision: bool, repeats: int, render_size: int, cloth: dict) -> dict:
     kind, params = GARMENTS[name]
-    env = simcloth.make_env(kind, num_envs=num_envs, garment_params=params, cloth={"self_collision": self_collision})
+    env = simcloth.make_env(kind, num_envs=num_envs, garment_params=params,
+                            cloth={"self_collision": self_collision, **cloth})
     key = jax.random.key(0)
     t = time.perf_counter()
     state = env.reset(key)
@@ -83,6 +85,7 @@ def bench(name: str, num_envs: int, self_collision: bool, repeats: int, render_s
         "num_envs": num_envs,
         "self_collision": self_collision,
         "substeps_per_control_step": env.cfg.cloth.substeps,
+        "self_collision_every": env.cfg.cloth.self_collision_every,
         "transitions_per_s": num_envs / step,
         "median_step_s": step,
         "particle_substeps_per_s": statistics.median(s * env.num_particles / t for s, t in zip(substeps, step_times)),
@@ -102,11 +105,14 @@ def main(argv=None):
     p.add_argument("--self-collision", nargs="+", default=["on", "off"], choices=["on", "off"])
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--render-size", type=int, default=64)
+    p.add_argument("--cloth", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="ClothConfig overrides, e.g. substeps=12 self_collision_every=2")
     args = p.parse_args(argv)
+    cloth = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.cloth)}
     for g in args.garments:
         for sc in args.self_collision:
             for e in args.envs:
-                print(json.dumps(bench(g, e, sc == "on", args.repeats, args.render_size)), flush=True)
+                print(json.dumps(bench(g, e, sc == "on", args.repeats, args.render_size, cloth)), flush=True)
 
 
 if __name__ == "__main__":

@@ -151,16 +151,21 @@ def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...]) -> dict:
     return data
 
 
+def read_yaml(path: str | Path | None) -> dict:
+    """The mapping in a YAML config file ({} for None), with clear errors for a missing file or a bad top level."""
+    if path is None:
+        return {}
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping")
+    return data
+
+
 def load(cls: type[T], path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (), **kw) -> T:
     """Load ``cls`` from a YAML file (or defaults when ``path`` is None), then overrides, then keyword values."""
-    data: dict = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config file not found: {path}")
-        data = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: the top level must be a mapping")
-    data = apply_overrides(data, overrides)
+    data = apply_overrides(read_yaml(path), overrides)
     data.update(kw)
     return from_dict(cls, data)

@@ -1,12 +1,13 @@
 """Batched position-based cloth solver in Warp kernels.
 
 Model: particles joined by stretch/shear and bend distance constraints, solved with XPBD "small steps" (many
-substeps, one Jacobi iteration each): every substep predicts positions under gravity, gathers the constraint
-corrections of each particle from its padded neighbour table, resolves particle self-collision (``wp.HashGrid``),
-one-way collision with the gripper's finger boxes and table contact with Coulomb friction, then derives
-velocities from the position change. Many cheap substeps make stiff cloth converge far better than many
-iterations of one large step (Macklin et al. 2019, "Small Steps in Physics Simulation"), and the gather form needs
-no atomics, so a batch is bit-identical to its envs stepped alone on the CPU.
+substeps, one Gauss-Seidel sweep each; Macklin et al. 2019, "Small Steps in Physics Simulation"). Every substep
+predicts positions under gravity, sweeps the constraints colour by colour (no two constraints of a colour share a
+particle: one launch per colour on the GPU, the same order serially in one launch per env on the CPU), applies
+long-range attachments to a grasped particle, resolves particle self-collision (``wp.HashGrid``), one-way
+collision with the gripper's finger boxes and table contact with Coulomb friction in one Jacobi pass, then derives
+velocities from the position change. Contact pushes are capped per substep so a deep overlap never launches the
+cloth. No float atomics touch positions, so a batch is bit-identical to its envs stepped alone on the CPU.
 
 All envs share one topology; env e owns particles ``[e*N, (e+1)*N)`` of flat arrays. Per-env parameters (scale,
 inverse mass, compliance, friction) are arrays of length E. For the hash grid, env e's particles are shifted by a
@@ -14,8 +15,9 @@ per-env offset so envs never share a cell; distances are always computed in unsh
 
 One call of :meth:`ClothSolver.simulate` runs one primitive: control steps follow a precomputed gripper trajectory
 (finger poses interpolated linearly across substeps), particles in the jaw are attached when it closes and
-released when it opens, and once an env's primitive is over it settles until no particle is faster than
-``settle_speed`` for ``settle_steps`` control steps (at most ``max_settle_steps``); settled envs are frozen.
+released when it opens, and once an env's primitive is over it settles until no particle moved faster than
+``settle_speed`` over a control step for ``settle_steps`` control steps (at most ``max_settle_steps``); settled
+envs are frozen.
 """
 
 from __future__ import annotations
@@ -41,14 +43,13 @@ class ClothConfig:
     damping: float = 1.0  # 1/s, linear velocity damping (air drag and internal friction stand-in)
     stretch_compliance: float = 0.0  # m/N; 0 = as inextensible as the substeps allow
     bend_compliance: float = 2.0e-4  # m/N; resistance to folding (small = drapes like fabric)
-    relaxation: float = 1.5  # Jacobi over-relaxation factor for the averaged constraint corrections
     thickness: float = 0.0  # collision distance between particles (m); 0 = the particle spacing (as SoftGym: radius = spacing)
-    table_friction: float = 0.75  # Coulomb coefficient against the table (SoftGym's dynamic friction)
     self_friction: float = 0.6  # Coulomb-like coefficient between touching cloth particles
     self_collision: bool = True
+    self_collision_every: int = 1  # resolve cloth-cloth contacts every N-th substep (N > 1 trades accuracy for speed)
     separation_speed: float = 1.0  # m/s: cap on how fast contacts (cloth-cloth, fingers) push particles out
     mass_per_area: float = 3.125  # kg/m^2 -> a 0.4 m towel weighs 0.5 kg as in the benchmark
-    settle_speed: float = 0.06  # m/s: at rest below this for settle_steps control steps (SoftGym: 0.6 mm per 1/100 s)
+    settle_speed: float = 0.03  # m/s: at rest below this for settle_steps control steps (0.6 mm per control step)
     settle_steps: int = 10
     max_settle_steps: int = 200
     max_speed: float = 10.0  # m/s clamp that keeps a bad grasp from launching particles
@@ -57,9 +58,7 @@ class ClothConfig:
         check(self.substeps >= 1, "substeps", "must be >= 1")
         check(self.stretch_compliance >= 0, "stretch_compliance", "must be >= 0")
         check(self.bend_compliance >= 0, "bend_compliance", "must be >= 0")
-        check(0.0 < self.relaxation < 2.0, "relaxation", "must be in (0, 2)")
         check(self.thickness >= 0, "thickness", "must be >= 0")
-        check(self.table_friction >= 0, "table_friction", "must be >= 0")
         check(self.self_friction >= 0, "self_friction", "must be >= 0")
         check(self.mass_per_area > 0, "mass_per_area", "must be > 0")
         check(self.damping >= 0, "damping", "must be >= 0")
@@ -68,6 +67,7 @@ class ClothConfig:
         check(self.max_settle_steps >= 0, "max_settle_steps", "must be >= 0")
         check(self.max_speed > 0, "max_speed", "must be > 0")
         check(self.separation_speed > 0, "separation_speed", "must be > 0")
+        check(self.self_collision_every >= 1, "self_collision_every", "must be >= 1")
 
 
 @wp.func
@@ -354,17 +354,27 @@ def _update(
     n: int,
     inv_dt: float,
     v: wp.array(dtype=wp.vec3),
-    max_speed_env: wp.array(dtype=float),
 ):
     i = wp.tid()
-    e = i // n
-    if frozen[e] != 0:
+    if frozen[i // n] != 0:
         v[i] = wp.vec3(0.0)
         return
-    vel = (p[i] - x[i]) * inv_dt
-    v[i] = vel
+    v[i] = (p[i] - x[i]) * inv_dt
     x[i] = p[i]
-    wp.atomic_max(max_speed_env, e, wp.length(vel))
+
+
+@wp.kernel
+def _motion(
+    x: wp.array(dtype=wp.vec3),
+    x_start: wp.array(dtype=wp.vec3),
+    n: int,
+    inv_dt: float,
+    max_speed_env: wp.array(dtype=float),
+):
+    """Per-env max particle speed over a control step, from its net displacement (as SoftGym's settle test):
+    contact jitter within the step cancels out instead of keeping the cloth "moving" forever."""
+    i = wp.tid()
+    wp.atomic_max(max_speed_env, i // n, wp.length(x[i] - x_start[i]) * inv_dt)
 
 
 @wp.kernel
@@ -484,6 +494,7 @@ class ClothSolver:
         m = num_envs * self.n
         self.p = wp.zeros(m, dtype=wp.vec3, device=dev)
         self.p2 = wp.zeros(m, dtype=wp.vec3, device=dev)
+        self.x_start = wp.zeros(m, dtype=wp.vec3, device=dev)
         self.shifted = wp.zeros(m, dtype=wp.vec3, device=dev)
         self.attached = wp.zeros(m, dtype=wp.int32, device=dev)
         self.attach_offset = wp.zeros(m, dtype=wp.vec3, device=dev)
@@ -552,8 +563,9 @@ class ClothSolver:
                                                      int(use_grid), n, 0, 0.0, h, cfg.separation_speed * sub_dt,
                                                      self.layer_dz],
                             outputs=[self.p2], **rec)
-        update = wp.launch(_update, dim=m, inputs=[x, self.p2, frozen, n, 1.0 / sub_dt],
-                           outputs=[v, self.max_speed_env], **rec)
+        update = wp.launch(_update, dim=m, inputs=[x, self.p2, frozen, n, 1.0 / sub_dt], outputs=[v], **rec)
+        motion = wp.launch(_motion, dim=m, inputs=[x, self.x_start, n, 1.0 / self.control_dt],
+                           outputs=[self.max_speed_env], **rec)
         settle = wp.launch(_settle, dim=num_envs, inputs=[active, 0, cfg.settle_speed, cfg.settle_steps,
                                                           cfg.max_settle_steps, self.max_speed_env],
                            outputs=[self.calm, self.since, frozen, steps], **rec)
@@ -562,6 +574,7 @@ class ClothSolver:
             if k < traj_len:
                 grasp.set_param_by_name("k", kk)
                 grasp.launch()
+            wp.copy(self.x_start, x)
             for s in range(cfg.substeps):
                 a = float(s + 1) / cfg.substeps if k < traj_len else 1.0
                 for cmd in (predict, collide):
@@ -571,11 +584,14 @@ class ClothSolver:
                 for cmd in constraints:
                     cmd.launch()
                 tether.launch()
-                if use_grid:
+                grid_now = use_grid and s % cfg.self_collision_every == 0
+                if grid_now:
                     shift.launch()
                     self.grid.build(self.shifted, h)
+                collide.set_param_by_name("self_collision", int(grid_now))
                 collide.launch()
                 update.launch()
+            motion.launch()
             settle.set_param_by_name("k", k)
             settle.launch()
             if on_step is not None:

@@ -511,16 +511,20 @@ def _hsv_to_rgb(hsv):
     return v[..., None] - v[..., None] * s[..., None] * jnp.clip(jnp.minimum(k, 4.0 - k), 0.0, 1.0)
 
 
-def make_env(garment: str = "towel", num_envs: int = 1, init: str = "crumpled", config: EnvConfig | None = None,
-             **overrides: Any) -> ClothEnv:
-    """Build a batched env. ``overrides`` set EnvConfig fields (nested sections as dicts or dotted keys)."""
-    if config is not None:
-        if overrides:
-            data = to_dict(config)
-            cfg = env_config(**{**data, "garment": garment or config.garment, "num_envs": num_envs,
-                                "init": init, **overrides})
-        else:
-            cfg = config
-    else:
-        cfg = env_config(garment, num_envs, init, **overrides)
-    return ClothEnv(cfg)
+def make_env(garment: str | None = None, num_envs: int | None = None, init: str | None = None,
+             config: EnvConfig | None = None, **overrides: Any) -> ClothEnv:
+    """Build a batched env. ``overrides`` set EnvConfig fields (nested sections as dicts or dotted keys).
+
+    Without ``config`` the defaults are a crumpled towel in one env; with it, arguments left as None keep the
+    config's values.
+    """
+    base = to_dict(config if config is not None else EnvConfig())
+    given = {k: v for k, v in (("garment", garment), ("num_envs", num_envs), ("init", init)) if v is not None}
+    if config is not None and not given and not overrides:
+        return ClothEnv(config)
+    data = {**base, **given}
+    for key, value in overrides.items():  # a section given as a dict updates that section, not replaces it
+        if isinstance(value, dict) and isinstance(data.get(key), dict) and key != "garment_params":
+            value = {**data[key], **value}
+        data[key] = value
+    return ClothEnv(env_config(**data))

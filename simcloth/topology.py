@@ -1,8 +1,9 @@
-"""Spring topology of a cloth mesh: stretch/shear and bend constraints as a padded per-particle neighbour table.
+"""Spring topology of a cloth mesh: stretch/shear and bend constraints, coloured for parallel Gauss-Seidel.
 
-The solver is a Jacobi-style position solver that *gathers* corrections per particle (no atomics), so every
-constraint is stored twice, once in each endpoint's row. That keeps results deterministic on every device and
-makes a batch of envs exactly equal to the same envs stepped alone.
+``build_springs`` gives a padded per-particle neighbour table (each constraint in both endpoints' rows);
+``color_constraints`` turns it into one list of constraints grouped so that no two of a group share a particle,
+which the solver sweeps group by group. ``rest_geodesics`` gives the rest-surface distances used by the
+long-range attachments.
 
 - stretch/shear springs: the unique triangle edges (on a towel grid these are the grid lines and one diagonal
   per quad).

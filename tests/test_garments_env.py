@@ -63,3 +63,40 @@ def test_garment_resets_crumpled_and_steps(kind):
     assert np.linalg.norm(tip[:2] - place_xy) < 2e-3
     assert abs(tip[2] - env.cfg.gripper.retreat_height) < 2e-3
     assert np.abs(np.asarray(s2.x) - np.asarray(s.x)).max() > 1e-3  # the cloth was moved
+
+    # stored positions set on the reset state reproduce the stepped state's observation and metrics
+    s3 = env.set_state(s, np.asarray(s2.x))
+    np.testing.assert_array_equal(np.asarray(s3.obs["rgb"]), np.asarray(s2.obs["rgb"]))
+    for key in ("coverage", "nc", "iou", "keypoints_visible", "success"):
+        np.testing.assert_array_equal(np.asarray(s3.metrics[key]), np.asarray(s2.metrics[key]), err_msg=key)
+    # NI is computed eagerly here and fused under jit in step: equal to float rounding
+    np.testing.assert_allclose(np.asarray(s3.metrics["ni"]), np.asarray(s2.metrics["ni"]), rtol=0, atol=1e-5)
+
+
+def test_docs_table_every_config_field_once():
+    """docs/simcloth.md has one table per config section listing exactly the dataclass's fields."""
+    import ast
+    import dataclasses
+    import re
+    from pathlib import Path
+
+    from simcloth.camera import CameraConfig
+    from simcloth.cloth import ClothConfig
+    from simcloth.env import CrumpleConfig, EnvConfig, RandomizeConfig
+    from simcloth.gripper import GripperConfig
+    from simcloth.render import RenderConfig
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "simcloth.md").read_text()
+    sections = {m.group(1): m.end() for m in re.finditer(r"^### `(\w+)`.*$", text, flags=re.MULTILINE)}
+    for cls in (EnvConfig, ClothConfig, GripperConfig, RenderConfig, RandomizeConfig, CrumpleConfig, CameraConfig):
+        assert cls.__name__ in sections, f"no '### `{cls.__name__}`' section"
+        body = re.split(r"^#", text[sections[cls.__name__]:], maxsplit=1, flags=re.MULTILINE)[0]
+        rows = re.findall(r"^\| `(\w+)` \|", body, flags=re.MULTILINE)
+        fields = [f.name for f in dataclasses.fields(cls)]
+        assert sorted(rows) == sorted(fields), f"{cls.__name__}: documented {rows}, fields {fields}"
+        for f in dataclasses.fields(cls):  # the documented default is the real one
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            row = re.search(rf"^\| `{f.name}` \| `([^`]*)` \|", body, flags=re.MULTILINE).group(1)
+            if not dataclasses.is_dataclass(default):
+                got = ast.literal_eval(row.replace("true", "True").replace("false", "False"))
+                assert got == default, f"{cls.__name__}.{f.name}: documented {got!r}, default {default!r}"

@@ -90,7 +90,8 @@ def test_towel_hung_by_one_corner_stretches_no_spring_over_10_percent():
 
 @pytest.fixture(scope="module")
 def flat_env():
-    return simcloth.make_env("towel", num_envs=1, init="flat", garment_params={"resolution": RES},
+    # 24 per side: on coarser meshes (16) a fold/unfold is chaotic -- the grasp box then spans whole cells
+    return simcloth.make_env("towel", num_envs=1, init="flat", garment_params={"resolution": 24},
                              crumple={"rotate": False, "placement_radius": 0.0})
 
 
@@ -123,32 +124,28 @@ def test_fold_diagonal_then_unfold(flat_env):
     assert float(s.metrics["nc"][0]) > 0.95
 
 
-def _material_point(x, triangles, xy):
-    """Triangle and barycentric weights of the cloth point above table point ``xy`` (flat cloth)."""
-    a, b, c = (x[triangles[:, k], :2] for k in range(3))
-    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
-    l1 = ((xy[0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (xy[1] - a[:, 1])) / det
-    l2 = ((b[:, 0] - a[:, 0]) * (xy[1] - a[:, 1]) - (xy[0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / det
-    w = np.stack([1 - l1 - l2, l1, l2], 1)
-    t = int(np.nonzero(np.all(w >= -1e-6, axis=1))[0][0])
-    return triangles[t], w[t]
-
-
 def test_pick_at_pixel_lands_at_that_pixels_table_point(flat_env):
+    """The cloth held by the jaw is carried rigidly from the pick pixel's table point to the place pixel's."""
     env = flat_env
     s = env.reset(jax.random.key(1))
     size = env.cfg.image_size
     pick_pix = np.array([size // 2 - 3, size // 2 + 2])
     place_pix = np.array([size // 2 + 6, size // 2 - 4])
     pick_uv, place_uv = (np.asarray(env.camera.pixel_to_uv(p, size)) for p in (pick_pix, place_pix))
-    tri, w = _material_point(np.asarray(s.x[0]), np.asarray(env.mesh.triangles),
-                             np.asarray(env.camera.uv_to_table(jnp.asarray(pick_uv)))[:2])
-    s = env.step(s, np.concatenate([pick_uv, place_uv])[None])
-    assert int(s.info["grasped"][0]) > 0
-    landed = (np.asarray(s.x[0])[tri] * w[:, None]).sum(axis=0)
-    target = np.asarray(env.camera.uv_to_table(jnp.asarray(place_uv)))[:2]
+    pick, place = (np.asarray(env.camera.uv_to_table(jnp.asarray(uv)))[:2] for uv in (pick_uv, place_uv))
+    x0 = np.asarray(s.x[0])
+    half = np.array([env.solver.grasp_half[0], env.solver.grasp_half[1]])
+    held = np.all(np.abs(x0[:, :2] - pick) <= half, axis=1)
+    action = np.concatenate([pick_uv, place_uv])[None]
+    s2, rec = env.step_with_frames(s, action, every=1)
+    assert int(s2.info["grasped"][0]) == held.sum() > 0
+    # the moment the jaw lets go (after it, the cloth may still relax a little)
+    _, _, traj = env._plan(s, jnp.asarray(action))
+    release = int(np.nonzero(np.diff(np.asarray(traj.holding[0]).astype(int)) == -1)[0][0])
+    moved = (rec["positions"][release, 0, :, :2] - x0[:, :2])[held].mean(axis=0)
     half_pixel = env.camera.table_half_extent() / size
-    assert np.linalg.norm(landed[:2] - target) < half_pixel
+    assert np.linalg.norm(moved - (place - pick)) < half_pixel
+    landed = np.append(pick + moved, 0.0)
     assert tuple(np.asarray(env.camera.uv_to_pixel(env.camera.point_to_uv(jnp.asarray(landed)), size))) == tuple(place_pix)
 
 

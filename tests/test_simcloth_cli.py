@@ -22,7 +22,7 @@ def test_demo_writes_a_decodable_mp4(tmp_path):
     assert strip.stat().st_size > 1000
 
 
-@pytest.mark.parametrize("prog", ["simcloth", "datagen"])
+@pytest.mark.parametrize("prog", ["simcloth", "datagen", "worldmodel"])
 def test_console_scripts_have_help(prog):
     r = subprocess.run([sys.executable, "-m", f"{prog}.cli", "--help"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr

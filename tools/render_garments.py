@@ -31,7 +31,7 @@ def render_kind(kind: str, size: int, seed: int, garment_params: dict) -> tuple[
     flat = env.render_frame(state.params, env.flat_positions(state.params), size=size)
     crumpled = env.render(state, size=size, gripper=False)
     info = {"particles": env.num_particles, "nc": float(state.metrics["nc"][0]),
-            "spacing": float(env.thickness)}
+            "thickness": float(env.thickness)}
     return np.asarray(flat[0]), np.asarray(crumpled[0]), info
 
 
@@ -46,7 +46,10 @@ def compose(rows: list[tuple[str, np.ndarray, np.ndarray, dict]]) -> np.ndarray:
     top = [_tile(f, f"{k}: flat ({i['particles']} particles)") for k, f, _, i in rows]
     bottom = [_tile(c, f"{k}: crumpled, NC {i['nc']:.2f}") for k, _, c, i in rows]
     gap = np.full((top[0].shape[0], 4, 3), 255, np.uint8)
-    join = lambda tiles: np.concatenate([x for t in tiles for x in (t, gap)][:-1], axis=1)  # noqa: E731
+
+    def join(tiles):
+        return np.concatenate([x for t in tiles for x in (t, gap)][:-1], axis=1)
+
     return np.concatenate([join(top), np.full((4, join(top).shape[1], 3), 255, np.uint8), join(bottom)], axis=0)
 
 
@@ -71,7 +74,7 @@ def main(argv=None) -> None:
             gp["spacing"] = args.spacing
         flat, crumpled, info = render_kind(kind, args.size, args.seed, gp)
         rows.append((kind, flat, crumpled, info))
-        print(f"{kind}: {info['particles']} particles, spacing {info['spacing'] * 1000:.2f} mm, "
+        print(f"{kind}: {info['particles']} particles, thickness {info['thickness'] * 1000:.2f} mm, "
               f"crumpled NC {info['nc']:.3f}, {time.time() - t0:.1f} s", flush=True)
     path = args.out / "garments.png"
     img = compose(rows)

@@ -11,9 +11,8 @@ import dataclasses
 from pathlib import Path
 from typing import Literal
 
-import yaml
 
-from clothwm.config import ConfigError, apply_overrides, check, from_dict, to_dict
+from clothwm.config import ConfigError, apply_overrides, check, from_dict, read_yaml, to_dict
 
 # Observation fields a model may read or reconstruct, with their channel counts and value kind.
 FIELDS: dict[str, tuple[int, str]] = {
@@ -317,15 +316,7 @@ def config_from_dict(data: dict) -> WorldModelConfig:
 
 def load_config(path: str | Path | None = None, overrides=()) -> WorldModelConfig:
     """Load a world-model config from YAML, then apply ``a.b=value`` overrides."""
-    data: dict = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config file not found: {path}")
-        data = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: the top level must be a mapping")
-    return config_from_dict(apply_overrides(data, list(overrides)))
+    return config_from_dict(apply_overrides(read_yaml(path), list(overrides)))
 
 
 __all__ = [
