@@ -323,11 +323,7 @@ class ClothEnv:
     def _metrics(self, x, params, flat_coverage, initial_coverage):
         occ, height = self._rasterize(x)
         flat = self.flat_positions(params)
-        rot, trans = metrics.best_fit_pose(jnp.asarray(self.mesh.vertices[:, :2]), x[..., :2])
-        fit = metrics.place_flat(jnp.asarray(self.mesh.vertices), rot, trans)
-        # place_flat works on the unscaled mesh; scale the fitted copy about its own centroid
-        centre = fit[..., :2].mean(axis=1, keepdims=True)
-        fit_xy = centre + (fit[..., :2] - centre) * params["scale"][:, None, None]
+        fit_xy = metrics.fit_flat(jnp.asarray(self.mesh.vertices[:, :2]), x[..., :2], params["scale"])
         fit = jnp.concatenate([fit_xy, flat[..., 2:]], -1)
         fit_occ, _ = self._rasterize(fit)
         kp = x[:, self.keypoint_index]

@@ -6,9 +6,9 @@ fixed square of the table, not from the camera image, so it is in m² and indepe
 - coverage = covered cells x cell area; NC = coverage / coverage of the same cloth laid flat (rasterised the
   same way, so a flat cloth has NC = 1 up to edge cells);
 - NI = (coverage - initial coverage) / (flat coverage - initial coverage), 0 when the episode started flat;
-- IoU with the goal: the flat cloth is laid at the rigid 2-D pose that best fits the current particles
-  (Procrustes/Kabsch on x, y), rasterised, and intersected with the current coverage — a translation- and
-  rotation-invariant version of "IoU with the goal mask";
+- IoU with the goal: the flat cloth (or its mirror image, whichever fits better: a cloth lying flat back side up
+  is flat) is laid at the rigid 2-D pose that best fits the current particles (Kabsch on x, y), rasterised, and
+  intersected with the current coverage — a translation- and rotation-invariant "IoU with the goal mask";
 - a keypoint is visible when nothing covers it from above (its height is within a cloth thickness of the
   highest cloth over its cell);
 - success: towels NC >= 0.99 with all four corners visible; garments NC > 0.9 and IoU > 0.8.
@@ -19,27 +19,38 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
-def best_fit_pose(flat_xy: jnp.ndarray, xy: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Rotation (E, 2, 2) and translation (E, 2) mapping ``flat_xy`` (N, 2) onto ``xy`` (E, N, 2) best (Kabsch)."""
+def fit_flat(flat_xy: jnp.ndarray, xy: jnp.ndarray, scale: jnp.ndarray) -> jnp.ndarray:
+    """The flat cloth (N, 2), scaled per env, at the planar pose that best fits ``xy`` (E, N, 2) -> (E, N, 2).
+
+    Both the cloth and its mirror image (lying back side up) are fitted; the closer one wins, so a cloth that is
+    flat but upside down counts as flat.
+    """
     c0 = flat_xy.mean(axis=0)
-    c1 = xy.mean(axis=1)
-    a = flat_xy - c0
-    b = xy - c1[:, None, :]
-    # 2-D Kabsch in closed form: the optimal angle maximises sum(b . R a).
-    s_cos = jnp.sum(a[None, :, 0] * b[..., 0] + a[None, :, 1] * b[..., 1], axis=1)
-    s_sin = jnp.sum(a[None, :, 0] * b[..., 1] - a[None, :, 1] * b[..., 0], axis=1)
+    rel = (flat_xy - c0)[None] * scale[:, None, None]
+    best, best_err = None, None
+    for sign in (1.0, -1.0):
+        tmpl = rel * jnp.array([sign, 1.0])
+        rot, trans = _kabsch(tmpl, xy)
+        fitted = jnp.einsum("eij,enj->eni", rot, tmpl) + trans[:, None, :]
+        err = jnp.sum((fitted - xy) ** 2, axis=(1, 2))
+        if best is None:
+            best, best_err = fitted, err
+        else:
+            better = (err < best_err)[:, None, None]
+            best = jnp.where(better, fitted, best)
+    return best
+
+
+def _kabsch(a: jnp.ndarray, xy: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Rotation (E, 2, 2) and translation (E, 2) best mapping per-env points ``a`` (E, N, 2) onto ``xy``."""
+    ca, c1 = a.mean(axis=1), xy.mean(axis=1)
+    p, q = a - ca[:, None], xy - c1[:, None]
+    s_cos = jnp.sum(p[..., 0] * q[..., 0] + p[..., 1] * q[..., 1], axis=1)
+    s_sin = jnp.sum(p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0], axis=1)
     theta = jnp.arctan2(s_sin, s_cos)
     c, s = jnp.cos(theta), jnp.sin(theta)
     rot = jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
-    trans = c1 - jnp.einsum("eij,j->ei", rot, c0)
-    return rot, trans
-
-
-def place_flat(flat: jnp.ndarray, rot: jnp.ndarray, trans: jnp.ndarray) -> jnp.ndarray:
-    """The flat cloth (N, 3) placed at per-env planar poses -> (E, N, 3)."""
-    xy = jnp.einsum("eij,nj->eni", rot, flat[:, :2]) + trans[:, None, :]
-    z = jnp.broadcast_to(flat[None, :, 2:3], xy.shape[:2] + (1,))
-    return jnp.concatenate([xy, z], axis=-1)
+    return rot, c1 - jnp.einsum("eij,ej->ei", rot, ca)
 
 
 def keypoint_visible(

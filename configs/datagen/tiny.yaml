@@ -15,4 +15,4 @@ policy:
 flat_fraction: 0.25          # one of the four episodes starts flat on average
 store_particles: false
 compression_level: 3
-sim: {}                      # simcloth.make_env overrides (e.g. a coarse mesh for speed), validated by simcloth
+sim: {garment_params: {resolution: 16}}   # simcloth.make_env overrides: a coarse 16x16 towel keeps it CPU-fast
