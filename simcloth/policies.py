@@ -1,7 +1,8 @@
-"""Scripted, batched policies acting on simcloth states (privileged: they may read particles and the flat pose).
+"""Scripted policies acting on simcloth states (privileged: they may read particles and the flat pose).
 
-The keypoint-matching flattener and folds (JAX), and the batched data-generation policies (NumPy). Each returns (E, 4) actions in
-normalised image coordinates.
+The keypoint-matching flattener and keypoint folds are batched JAX functions returning (E, 4) actions; the
+data-generation policies below act for one env at a time with that episode's own RNG. Actions are normalised
+image coordinates (pick u, pick v, place u, place v).
 """
 
 from __future__ import annotations
