@@ -162,7 +162,7 @@ def _project(
 
 
 @wp.kernel
-def _constraints_color(
+def _constraints(
     p: wp.array(dtype=wp.vec3),
     ci: wp.array(dtype=wp.int32),
     cj: wp.array(dtype=wp.int32),
@@ -176,39 +176,27 @@ def _constraints_color(
     bend_alpha: wp.array(dtype=float),
     n: int,
     inv_dt2: float,
+    serial: int,
     first: int,
     count: int,
 ):
-    """One colour of the Gauss-Seidel sweep in parallel (GPU): no two constraints of a colour share a particle."""
+    """Gauss-Seidel sweep over the colour-grouped constraints.
+
+    GPU (serial = 0): one launch per colour [first, first + count), dim = E * count, a thread per constraint --
+    no two constraints of a colour share a particle. CPU (serial = 1): one launch, dim = E, each thread walks all
+    constraints in colour order: the same arithmetic in the same order, without a launch per colour.
+    """
     tid = wp.tid()
-    e = tid // count
-    if frozen[e] == 0:
-        _project(p, first + tid - e * count, e, ci, cj, crest, ckind, attached, scale[e], inv_mass[e],
-                 stretch_alpha[e], bend_alpha[e], n, inv_dt2)
-
-
-@wp.kernel
-def _constraints_serial(
-    p: wp.array(dtype=wp.vec3),
-    ci: wp.array(dtype=wp.int32),
-    cj: wp.array(dtype=wp.int32),
-    crest: wp.array(dtype=float),
-    ckind: wp.array(dtype=wp.int32),
-    attached: wp.array(dtype=wp.int32),
-    frozen: wp.array(dtype=wp.int32),
-    scale: wp.array(dtype=float),
-    inv_mass: wp.array(dtype=float),
-    stretch_alpha: wp.array(dtype=float),
-    bend_alpha: wp.array(dtype=float),
-    n: int,
-    inv_dt2: float,
-):
-    """The whole sweep, colour by colour, in one launch per env (CPU): same arithmetic as the coloured launches."""
-    e = wp.tid()
-    if frozen[e] == 0:
-        for c in range(ci.shape[0]):
-            _project(p, c, e, ci, cj, crest, ckind, attached, scale[e], inv_mass[e], stretch_alpha[e],
-                     bend_alpha[e], n, inv_dt2)
+    if serial != 0:
+        if frozen[tid] == 0:
+            for c in range(ci.shape[0]):
+                _project(p, c, tid, ci, cj, crest, ckind, attached, scale[tid], inv_mass[tid],
+                         stretch_alpha[tid], bend_alpha[tid], n, inv_dt2)
+    else:
+        e = tid // count
+        if frozen[e] == 0:
+            _project(p, first + tid - e * count, e, ci, cj, crest, ckind, attached, scale[e], inv_mass[e],
+                     stretch_alpha[e], bend_alpha[e], n, inv_dt2)
 
 
 @wp.kernel
@@ -551,9 +539,9 @@ class ClothSolver:
         cons_args = [self.p, self.ci, self.cj, self.crest, self.ckind, self.attached, frozen, pr["scale"],
                      pr["inv_mass"], pr["stretch_alpha"], pr["bend_alpha"], n, inv_dt2]
         if dev.is_cpu:
-            constraints = [wp.launch(_constraints_serial, dim=num_envs, inputs=cons_args, **rec)]
+            constraints = [wp.launch(_constraints, dim=num_envs, inputs=cons_args + [1, 0, 0], **rec)]
         else:
-            constraints = [wp.launch(_constraints_color, dim=num_envs * count, inputs=cons_args + [first, count], **rec)
+            constraints = [wp.launch(_constraints, dim=num_envs * count, inputs=cons_args + [0, first, count], **rec)
                            for first, count in self.colors]
         use_grid = self.grid is not None
         shift = wp.launch(_shift, dim=m, inputs=[self.p, n], outputs=[self.shifted], **rec)

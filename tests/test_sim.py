@@ -220,3 +220,22 @@ def test_200_random_actions_stay_finite_and_bounded():
         assert np.all(np.isfinite(x))
         assert np.abs(x[..., :2]).max() < 1.5 and x[..., 2].min() >= 0.0 and x[..., 2].max() < 0.5
         assert np.all(np.isfinite(np.asarray(s.obs["depth"])))
+
+
+def test_coloured_launches_equal_the_serial_sweep():
+    """The GPU path (one launch per colour) and the CPU path (one serial sweep) give the same positions."""
+    from simcloth.cloth import _constraints
+
+    mesh, _, solver, x, _, params = _solver_case(res=10)
+    rng = np.random.default_rng(0)
+    start = (mesh.vertices * 0.9 + rng.normal(0, 0.003, mesh.vertices.shape)).astype(np.float32)
+    args = lambda p: [p, solver.ci, solver.cj, solver.crest, solver.ckind, solver.attached,
+                      wp.zeros(1, dtype=wp.int32), params["scale"], params["inv_mass"], params["stretch_alpha"],
+                      params["bend_alpha"], mesh.num_particles, 1.0 / (0.02 / 16) ** 2]
+    serial = wp.array(start, dtype=wp.vec3)
+    wp.launch(_constraints, dim=1, inputs=args(serial) + [1, 0, 0])
+    coloured = wp.array(start, dtype=wp.vec3)
+    for first, count in solver.colors:
+        wp.launch(_constraints, dim=count, inputs=args(coloured) + [0, first, count])
+    np.testing.assert_array_equal(serial.numpy(), coloured.numpy())
+    assert not np.array_equal(serial.numpy(), start)
