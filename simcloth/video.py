@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import cv2
@@ -22,7 +23,9 @@ def write_mp4(path: str | Path, frames, fps: int = 20) -> Path:
         str(path), (w, h), fps=fps, codec="libx264", pix_fmt_out="yuv420p", macro_block_size=2,
         output_params=["-crf", "23", "-movflags", "+faststart"],
     )
-    writer.send(None)
+    with warnings.catch_warnings():  # ffmpeg is fork-exec'd at once: JAX's fork warning does not apply
+        warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
+        writer.send(None)
     for f in frames:
         writer.send(np.ascontiguousarray(f))
     writer.close()

@@ -104,6 +104,19 @@ def _to_float(x, name: str, image: ImageConfig):
     return jnp.clip((x - lo) / (hi - lo), 0.0, 1.0) - 0.5
 
 
+def stack_images(fields, names, image: ImageConfig):
+    """uint8/float fields (rgb (..., H, W, 3), depth/mask (..., H, W, 1)) -> the model's float stack in [-0.5, 0.5].
+
+    Accepts depth and mask with or without their trailing channel axis (env observations have none).
+    """
+    def one(n):
+        x = jnp.asarray(fields[n])
+        if FIELDS[n][0] == 1 and x.shape[-1] != 1:
+            x = x[..., None]
+        return _to_float(x, n, image)
+    return jnp.concatenate([one(n) for n in names], -1)
+
+
 def to_batch(window, image: ImageConfig):
     """Raw window -> model batch: float32 images in [-0.5, 0.5] stacked per ``image.inputs`` / ``outputs``."""
     stack = lambda names: jnp.concatenate([_to_float(window[n], n, image) for n in names], -1)  # noqa: E731

@@ -15,4 +15,4 @@ policy:
 flat_fraction: 0.25          # one of the four episodes starts flat on average
 store_particles: false
 compression_level: 3
-sim: {garment_params: {resolution: 16}}   # simcloth.make_env overrides: a coarse 16x16 towel keeps it CPU-fast
+sim: {garment_params: {resolution: 16}, cloth: {bend_compliance: 2.0e-2}}  # coarse 16x16 towel: CPU-fast; softer bending so it crumples

@@ -1,0 +1,150 @@
+"""Cross-entropy method over pick-and-place plans: one jitted function, a fixed population, explicit keys.
+
+A plan is (horizon, 4) actions (pick u, pick v, place u, place v) in [-1, 1]. Each iteration draws ``population``
+candidates from a diagonal Gaussian, clips them to [-1, 1], scores them with ``cost_fn``, and refits the Gaussian
+to the ``elites`` cheapest *valid* candidates. Invalid candidates (first pick off the cloth mask) never become
+elites; when fewer than ``elites`` are valid, all valid ones are used; when none is, the Gaussian is kept.
+ClothMaskPick drops invalid candidates, so its population shrinks; keeping it fixed and masking is the same
+selection with static shapes (REFERENCE §6). The result is the clipped mean of the last Gaussian -- unless its
+pick is off the mask (the mask need not be convex), when the cheapest valid candidate seen is returned instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+
+from clothwm.config import check
+
+
+@dataclasses.dataclass(frozen=True)
+class CEMConfig:
+    """The defaults are ClothMaskPick-MPC's planner (REFERENCE §6)."""
+
+    population: int = 5000
+    iterations: int = 100
+    elite_fraction: float = 0.1  # of the drawn population: 500 elites of 5000
+    horizon: int = 1
+    init_std: float = 1.0
+    pick_sampling: Literal["gaussian", "mask"] = "gaussian"  # "mask": first picks drawn from cloth pixels
+    off_mask: Literal["exclude", "snap", "allow"] = "exclude"  # what happens to a first pick off the mask
+    warm_start: bool = False  # start from the previous plan shifted by one step instead of mean 0
+    sample_imagination: bool = False  # score candidates on sampled (True) or mean (False) prior states
+
+    def __post_init__(self):
+        check(self.population >= 2, "population", "must be >= 2")
+        check(self.iterations >= 1, "iterations", "must be >= 1")
+        check(0.0 < self.elite_fraction <= 1.0, "elite_fraction", "must be in (0, 1]")
+        check(self.horizon >= 1, "horizon", "must be >= 1")
+        check(self.init_std > 0, "init_std", "must be > 0")
+
+    @property
+    def elites(self) -> int:
+        return max(1, int(round(self.elite_fraction * self.population)))
+
+
+def pick_pixels(uv, size: int):
+    """(row, col) int32 of normalised image coordinates uv (..., 2); the dataset's int((a + 1) * H / 2) rule."""
+    px = jnp.clip(jnp.floor((uv + 1.0) * (size / 2.0)).astype(jnp.int32), 0, size - 1)
+    return px[..., 1], px[..., 0]
+
+
+def on_mask(mask, uv):
+    """Whether each pick uv (N, 2) lands on a cloth pixel of ``mask`` (H, W)."""
+    row, col = pick_pixels(uv, mask.shape[0])
+    return mask[row, col] > 0
+
+
+def pixel_centres(size: int):
+    """(size², 2) normalised (u, v) of every pixel centre in row-major order."""
+    c = (jnp.arange(size) + 0.5) * (2.0 / size) - 1.0
+    v, u = jnp.meshgrid(c, c, indexing="ij")
+    return jnp.stack([u.ravel(), v.ravel()], -1)
+
+
+def nearest_cloth_pixel(mask):
+    """(H·W,) flat index of the nearest cloth pixel to every pixel (itself when on cloth; 0 if no cloth)."""
+    size = mask.shape[0]
+    uv = pixel_centres(size)
+    cloth = mask.ravel() > 0
+
+    def one(p):
+        d = jnp.sum((uv - p) ** 2, -1)
+        return jnp.argmin(jnp.where(cloth, d, jnp.inf))
+
+    return jax.lax.map(one, uv, batch_size=256)
+
+
+def _sample_mask_picks(key, mask, mean, std, n):
+    """n picks drawn from cloth pixels weighted by the Gaussian (mean, std) (2,), jittered inside the pixel."""
+    size = mask.shape[0]
+    uv = pixel_centres(size)
+    logp = -0.5 * jnp.sum(((uv - mean) / std) ** 2, -1)
+    logits = jnp.where(mask.ravel() > 0, logp, -jnp.inf)
+    logits = jnp.where(jnp.any(mask > 0), logits, 0.0)  # no cloth: uniform over the image
+    k1, k2 = jax.random.split(key)
+    idx = jax.random.categorical(k1, logits, shape=(n,))
+    jitter = jax.random.uniform(k2, (n, 2), minval=-1.0, maxval=1.0) / size
+    return uv[idx] + jitter
+
+
+def cem(cost_fn: Callable, key, cfg: CEMConfig, mask=None, mean=None):
+    """Plan (horizon, 4) minimising ``cost_fn(candidates (P, horizon, 4), key) -> (P,)``.
+
+    ``mask`` (H, W) is the current cloth mask (None: no pick constraint); ``mean`` an initial mean (warm start).
+    Returns (plan, info) with the final mean, std and the number of valid candidates per iteration.
+    """
+    shape = (cfg.horizon, 4)
+    mean = jnp.zeros(shape) if mean is None else jnp.asarray(mean, jnp.float32).reshape(shape)
+    std = jnp.full(shape, cfg.init_std)
+    constrained = mask is not None and cfg.off_mask != "allow"
+    table = nearest_cloth_pixel(mask) if mask is not None and cfg.off_mask == "snap" else None
+
+    def iteration(carry, key):
+        mean, std, best, best_cost = carry
+        k1, k2, k3 = jax.random.split(key, 3)
+        cand = mean + std * jax.random.normal(k1, (cfg.population,) + shape)
+        cand = jnp.clip(cand, -1.0, 1.0)
+        if mask is not None and cfg.pick_sampling == "mask":
+            cand = cand.at[:, 0, :2].set(_sample_mask_picks(k2, mask, mean[0, :2], std[0, :2], cfg.population))
+        if table is not None:
+            row, col = pick_pixels(cand[:, 0, :2], mask.shape[0])
+            snapped = pixel_centres(mask.shape[0])[table[row * mask.shape[0] + col]]
+            keep = mask[row, col] > 0
+            cand = cand.at[:, 0, :2].set(jnp.where(keep[:, None], cand[:, 0, :2], snapped))
+        cost = cost_fn(cand, k3)
+        valid = on_mask(mask, cand[:, 0, :2]) if constrained else jnp.ones(cfg.population, bool)
+        valid = valid & jnp.isfinite(cost)
+        mean, std = refit(cand, cost, valid, cfg.elites, mean, std)
+        i = jnp.argmin(jnp.where(valid, cost, jnp.inf))
+        better = valid[i] & (cost[i] < best_cost)
+        best = jnp.where(better, cand[i], best)
+        return (mean, std, best, jnp.where(better, cost[i], best_cost)), valid.sum()
+
+    keys = jax.random.split(key, cfg.iterations)
+    init = (mean, std, jnp.clip(mean, -1.0, 1.0), jnp.asarray(jnp.inf))
+    (mean, std, best, best_cost), n_valid = jax.lax.scan(iteration, init, keys)
+    plan = jnp.clip(mean, -1.0, 1.0)
+    if constrained:
+        # The mean of on-cloth picks can fall off a non-convex mask: then return the best valid candidate seen.
+        off = ~on_mask(mask, plan[None, 0, :2])[0] & jnp.isfinite(best_cost)
+        plan = jnp.where(off, best, plan)
+    return plan, {"mean": mean, "std": std, "valid": n_valid, "best_cost": best_cost}
+
+
+def refit(cand, cost, valid, elites: int, mean, std):
+    """Mean and (biased) std of the ``elites`` cheapest valid candidates; unchanged when none is valid."""
+    score = jnp.where(valid, -cost, -jnp.inf)
+    top, idx = jax.lax.top_k(score, elites)
+    w = jnp.isfinite(top).astype(cand.dtype)  # an elite slot filled by an invalid candidate counts for nothing
+    n = w.sum()
+    x = cand[idx]
+    wx = w[:, None, None]
+    new_mean = (wx * x).sum(0) / jnp.maximum(n, 1.0)
+    new_std = jnp.sqrt((wx * (x - new_mean) ** 2).sum(0) / jnp.maximum(n, 1.0))
+    ok = n > 0
+    return jnp.where(ok, new_mean, mean), jnp.where(ok, new_std, std)

@@ -1,0 +1,138 @@
+"""Live closed-loop evaluation: every agent runs the same fixed eval sets in the simulator, one env per episode.
+
+Writes, under the output directory::
+
+    evalset-<set>.json              the initial states (key data, initial NC, tier)
+    records/<set>/<agent>.npz       per-episode actions, metrics at every observation, planning times (+ imagined)
+    records/<set>/<agent>.json      what produced the record (agent spec, checkpoint step, config fingerprint)
+    results.json / .csv / .md       per agent and set: final and max-so-far NC, NI, IoU, success, ms/action
+    nc_per_step.png                 mean NC per step, all agents
+    videos/<agent>-<set>-ep<i>.mp4  real episode (pick -> place arrows, NC) beside the imagined next observation
+
+Rerunning the same command reuses every record whose producer is unchanged.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from clothwm.config import to_dict
+from planners import report
+from planners.agents import MPCAgent, check_spec, make_agent
+from planners.config import EvalConfig
+from planners.evalset import build_set, env_for, set_keys
+
+METRICS = ("nc", "ni", "iou", "coverage", "success", "reward", "keypoints_visible")
+
+
+def observation(state) -> dict:
+    return {**state.obs, "state": state}
+
+
+def run_episodes(env, agent, state, steps: int, key, desc: str = "", progress: bool = True) -> dict:
+    """Run ``agent`` for ``steps`` actions from the batched ``state``; the per-episode record (NumPy arrays)."""
+    obs = observation(state)
+    agent.reset(obs)
+    hist = {m: [np.asarray(state.metrics[m])] for m in METRICS}
+    actions, plan_s, imagined = [], [], []
+    for t in tqdm(range(steps), desc=desc, unit="step", disable=not progress, leave=False):
+        t0 = time.perf_counter()
+        a, info = agent.act(obs, jax.random.fold_in(key, t))
+        a = np.asarray(a, np.float32)
+        plan_s.append(time.perf_counter() - t0)
+        state = env.step(state, a)
+        obs = observation(state)
+        actions.append(a)
+        if "imagined" in info:
+            imagined.append(info["imagined"])
+        for m in METRICS:
+            hist[m].append(np.asarray(state.metrics[m]))
+    rec = {m: np.stack(v, 1) for m, v in hist.items()}
+    rec["actions"] = np.stack(actions, 1)
+    rec["plan_ms"] = np.asarray(plan_s) * 1e3 / env.num_envs  # per action: batch time shared by its envs
+    if imagined:
+        rec["imagined"] = np.stack(imagined, 1)
+    return rec
+
+
+def _producer(cfg: EvalConfig, evalset: dict, agent) -> dict:
+    out = {"agent": agent.name, "evalset": evalset["fingerprint"], "steps": cfg.steps}
+    if isinstance(agent, MPCAgent):
+        out.update(checkpoint=str(Path(agent.checkpoint).absolute()), checkpoint_step=agent.step,
+                   cem=to_dict(cfg.cem))
+    return out
+
+
+def _load_record(path: Path, producer: dict):
+    meta = path.with_suffix(".json")
+    if not (path.exists() and meta.exists()):
+        return None
+    if json.loads(meta.read_text()).get("producer") != producer:
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _save_record(path: Path, rec: dict, producer: dict, evalset: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **rec)
+    tmp.replace(path)
+    path.with_suffix(".json").write_text(json.dumps({"producer": producer, "tier": evalset["tier"],
+                                                     "initial_nc": evalset["initial_nc"]}, indent=1))
+
+
+def agent_names(specs) -> list[str]:
+    names = [check_spec(s) for s in specs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"agent names must be unique, repeated: {', '.join(dup)}")
+    return names
+
+
+def evaluate(cfg: EvalConfig, agents: list[str], out, progress: bool = True, videos: bool = True,
+             log=print) -> dict:
+    """Run every agent on every eval set (reusing finished records); write results, plot and videos."""
+    out = Path(out)
+    names = agent_names(agents)
+    window = cfg.steps + 1
+    results: dict[str, dict] = {}
+    curves: dict[str, dict] = {}
+    for si, s in enumerate(cfg.sets):
+        evalset = build_set(cfg, si, out / f"evalset-{s.name}.json", log=log)
+        env = env_for(cfg, si, len(evalset["keys"]))
+        state0 = None
+        results[s.name], curves[s.name] = {}, {}
+        for spec, name in zip(agents, names):
+            agent = make_agent(spec, env, cfg.cem, window)
+            producer = _producer(cfg, evalset, agent)
+            path = out / "records" / s.name / f"{name}.npz"
+            rec = _load_record(path, producer)
+            if rec is None:
+                if state0 is None:
+                    state0 = env.reset(set_keys(evalset))
+                t0 = time.time()
+                key = jax.random.fold_in(jax.random.key(cfg.seed), 1000 + si)
+                rec = run_episodes(env, agent, state0, cfg.steps, key, desc=f"{s.name}/{name}", progress=progress)
+                _save_record(path, rec, producer, evalset)
+                log(f"  {s.name}/{name}: {len(evalset['keys'])} episodes x {cfg.steps} actions in "
+                    f"{time.time() - t0:.0f} s, final NC {rec['nc'][:, -1].mean():.3f}")
+            else:
+                log(f"  {s.name}/{name}: reusing {path}")
+            results[s.name][name] = report.summarise(rec, evalset["tier"])
+            curves[s.name][name] = rec["nc"].mean(0)
+    files = report.write(results, curves, out)
+    if videos:
+        from planners.video import render_videos
+
+        files += render_videos(cfg, out, names)
+    for line in report.markdown(results).splitlines():
+        log(line)
+    log("wrote " + ", ".join(str(f) for f in files))
+    return results

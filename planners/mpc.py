@@ -1,0 +1,138 @@
+"""World-model MPC: CEM over imagined roll-outs of a trained RSSM or TSSM, batched over envs, one jit.
+
+Per control step and env the observed history (images and the actions that led into them) is encoded once into a
+context (the RSSM's last state, or the TSSM's keys/values) that every candidate shares; each candidate plan is
+imagined from it and scored by the negative sum of predicted rewards. The history sits at the end of a fixed
+window of ``window`` steps (blank steps before it, ``is_first`` at its start), so the jitted function has one
+shape for the whole episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from planners.cem import CEMConfig, cem
+from worldmodel import data as wdata
+from worldmodel.checkpoint import CheckpointError, load_model
+
+
+class PlannerError(ValueError):
+    """A checkpoint that cannot drive the requested env (missing, or trained on other images)."""
+
+
+@dataclasses.dataclass
+class Plan:
+    actions: np.ndarray  # (E, 4) first action of each env's plan
+    plans: np.ndarray  # (E, horizon, 4)
+    imagined: np.ndarray  # (E, H, W, 3) uint8: the decoded predicted next observation
+    valid: np.ndarray  # (E, iterations) valid candidates per CEM iteration
+    predicted_reward: np.ndarray  # (E,) predicted reward of the first step of the plan
+
+
+def load_planner_model(path, image_size: int):
+    """(model, config, step) of a checkpoint, checked against the env's observation size."""
+    path = Path(path)
+    if not path.exists():
+        raise PlannerError(f"checkpoint {path} does not exist")
+    try:
+        model, cfg, step = load_model(path)
+    except CheckpointError as e:
+        raise PlannerError(str(e)) from None
+    if cfg.model.image.size != image_size:
+        raise PlannerError(f"checkpoint {path} was trained on {cfg.model.image.size}px images but the env "
+                           f"observes {image_size}px (set the eval config's sim.image_size to match)")
+    return model, cfg, step
+
+
+def to_display(images, outputs) -> np.ndarray:
+    """Model output images (..., H, W, C) in [-0.5, 0.5] -> uint8 RGB (rgb channels, else the first as grey)."""
+    x = np.clip((np.asarray(images) + 0.5) * 255.0, 0, 255).astype(np.uint8)
+    if outputs[0] == "rgb":
+        return x[..., :3]
+    return np.repeat(x[..., :1], 3, axis=-1)
+
+
+class WorldModelPlanner:
+    """Jitted batched CEM through a world model. ``plan`` takes the history window of every env."""
+
+    def __init__(self, model, model_cfg, cem_cfg: CEMConfig, window: int):
+        self.model_cfg = model_cfg
+        self.image = model_cfg.model.image
+        self.cem_cfg = cem_cfg
+        self.window = window
+        graphdef, params = nnx.split(model)
+        self._params = params
+        self._plan = jax.jit(self._build(graphdef))
+
+    def _build(self, graphdef):
+        cfg = self.cem_cfg
+
+        def plan(params, images, actions, is_first, masks, keys, means):
+            model = nnx.merge(graphdef, params)
+
+            def one(img, act, first, mask, key, mean):
+                _, ctx = model.observe(img[None], act[None], first[None])
+
+                def cost(cand, k):
+                    states = model.imagine(ctx, cand, k if cfg.sample_imagination else None)
+                    return -model.reward(states).sum(-1)
+
+                best, info = cem(cost, key, cfg, mask, mean)
+                nxt = model.imagine(ctx, best[None])
+                return best, model.decode(jax.tree.map(lambda x: x[:, :1], nxt))[0, 0], info["valid"], \
+                    model.reward(nxt)[0, 0]
+
+            return jax.vmap(one)(images, actions, is_first, masks, keys, means)
+
+        return plan
+
+    def images(self, obs) -> jax.Array:
+        """The model's input stack for env observations (E, H, W, ...)."""
+        return wdata.stack_images(obs, self.image.inputs, self.image)
+
+    def plan(self, images, actions, is_first, masks, key, means=None) -> Plan:
+        """images (E, window, H, W, C) float, actions (E, window, 4), is_first (E, window), masks (E, H, W)."""
+        e = images.shape[0]
+        keys = jax.random.split(key, e)
+        if means is None:
+            means = jnp.zeros((e, self.cem_cfg.horizon, 4))
+        best, imagined, valid, rew = self._plan(self._params, images, actions, is_first, masks, keys, means)
+        best = np.asarray(best)
+        return Plan(actions=best[:, 0], plans=best, imagined=to_display(imagined, self.image.outputs),
+                    valid=np.asarray(valid), predicted_reward=np.asarray(rew))
+
+
+class History:
+    """Each env's observed images and the actions that led into them, laid out at the end of a fixed window."""
+
+    def __init__(self, window: int):
+        self.window = window
+        self.images: list[jax.Array] = []  # per step: (E, H, W, C) model floats
+        self.actions: list[np.ndarray] = []  # per step: (E, 4), the action into that image (0 at the start)
+
+    def reset(self, images) -> None:
+        self.images = [images]
+        self.actions = [np.zeros((images.shape[0], 4), np.float32)]
+
+    def append(self, action, images) -> None:
+        self.images.append(images)
+        self.actions.append(np.asarray(action, np.float32))
+        if len(self.images) > self.window:  # keep the latest steps; the model sees a truncated history
+            self.images.pop(0)
+            self.actions.pop(0)
+
+    def arrays(self):
+        n, w = len(self.images), self.window
+        img = jnp.stack(self.images, 1)
+        act = jnp.asarray(np.stack(self.actions, 1))
+        pad = w - n
+        img = jnp.pad(img, [(0, 0), (pad, 0)] + [(0, 0)] * (img.ndim - 2))
+        act = jnp.pad(act, [(0, 0), (pad, 0), (0, 0)])
+        first = jnp.zeros(img.shape[:2], bool).at[:, pad].set(True)
+        return img, act, first

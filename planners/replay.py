@@ -1,0 +1,100 @@
+"""The dissertation's protocol made physical (its Table 5.5): act once from each recorded state of a dataset.
+
+For every episode of a dataset split written with ``store_particles: true`` and every step t, the simulator is set
+to the recorded particles (``ClothEnv.set_state``), the agent sees the recorded history o_0..o_t and a_0..a_{t-1}
+and chooses an action, the simulator executes it once, and the NC after it is measured. The episode's parameters
+(size, stiffness, colours) come back from its seed: the env is reset with the key datagen used.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from datagen.store import open_dataset
+from planners.agents import MPCAgent, make_agent
+from planners.config import EvalConfig
+from planners.evaluate import agent_names
+from simcloth import make_env
+
+FIELDS = ["rgb", "depth", "mask", "action", "nc", "coverage", "particles", "seed", "garment"]
+
+
+def load_replay_data(dataset, split: str, episodes: int | None):
+    ds = open_dataset(dataset)
+    if "particles" not in ds.fields:
+        raise ValueError(f"{dataset}: stored without particle positions; --replay needs a dataset generated with "
+                         "store_particles: true")
+    idx = ds.split(split)
+    if episodes is not None:
+        idx = idx[:episodes]
+    if len(idx) == 0:
+        raise ValueError(f"{dataset}: split {split!r} has no episodes")
+    return ds, ds.load(FIELDS, episodes=idx)
+
+
+def replay_agent(env, base, agent, data, key, progress: bool = True, desc: str = "") -> np.ndarray:
+    """NC after the agent's action from every recorded state: (E, T)."""
+    steps = data["action"].shape[1]
+    obs_at = lambda t: {k: data[k][:, t] for k in ("rgb", "depth", "mask")}
+    out = np.zeros((env.num_envs, steps), np.float32)
+    for t in tqdm(range(steps), desc=desc, unit="state", disable=not progress, leave=False):
+        state = env.set_state(base, data["particles"][:, t])
+        obs = {**obs_at(t), "state": state}
+        agent.reset(obs)
+        if isinstance(agent, MPCAgent):
+            images = [agent.planner.images(obs_at(k)) for k in range(t + 1)]
+            actions = [np.zeros_like(data["action"][:, 0])] + [data["action"][:, k] for k in range(t)]
+            agent.condition(images, actions)
+        a, _ = agent.act(obs, jax.random.fold_in(key, t))
+        out[:, t] = np.asarray(env.step(state, np.asarray(a, np.float32)).metrics["nc"])
+    return out
+
+
+def replay_evaluate(cfg: EvalConfig, agents: list[str], dataset, out, split: str = "eval",
+                    episodes: int | None = None, progress: bool = True, log=print) -> dict:
+    """Per agent: mean NC before and after its one action over all recorded states; writes replay-<split>.*"""
+    names = agent_names(agents)
+    ds, data = load_replay_data(dataset, split, episodes)
+    dcfg = ds.manifest["config"]
+    nc_after = {n: [] for n in names}
+    before, recorded = [], []
+    for g in np.unique(data["garment"]):
+        sel = np.nonzero(data["garment"] == g)[0]
+        part = {k: v[sel] for k, v in data.items()}
+        env = make_env(ds.garments[int(g)], num_envs=len(sel), image_size=dcfg["image_size"], **dcfg["sim"])
+        keys = jax.numpy.stack([jax.random.key(int(s)) for s in part["seed"]])
+        base = env.reset(keys)
+        base = base.replace(initial_coverage=jax.numpy.asarray(part["coverage"][:, 0]))
+        before.append(part["nc"][:, :-1])
+        recorded.append(part["nc"][:, 1:])
+        log(f"replay: {len(sel)} {ds.garments[int(g)]} episodes x {part['action'].shape[1]} recorded states")
+        for spec, name in zip(agents, names):
+            agent = make_agent(spec, env, cfg.cem, part["action"].shape[1] + 1)
+            key = jax.random.fold_in(jax.random.key(cfg.seed), 2000 + int(g))
+            nc_after[name].append(replay_agent(env, base, agent, part, key, progress, desc=f"replay/{name}"))
+    before, recorded = np.concatenate(before), np.concatenate(recorded)
+    rows = {"dataset actions": _row(before, recorded)}
+    for name in names:
+        rows[name] = _row(before, np.concatenate(nc_after[name]))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"replay-{split}.json").write_text(json.dumps({"dataset": str(dataset), "split": split,
+                                                          "episodes": int(before.shape[0]), "rows": rows}, indent=1))
+    md = ["| agent | states | NC before | NC after | mean ΔNC | improved |", "|---|---|---|---|---|---|"]
+    md += [f"| {n} | {r['states']} | {r['nc_before']:.3f} | {r['nc_after']:.3f} | {r['delta']:+.3f} | "
+           f"{r['improved']:.1%} |" for n, r in rows.items()]
+    (out / f"replay-{split}.md").write_text("\n".join(md) + "\n")
+    for line in md:
+        log(line)
+    log(f"wrote {out / f'replay-{split}.json'}, {out / f'replay-{split}.md'}")
+    return rows
+
+
+def _row(before: np.ndarray, after: np.ndarray) -> dict:
+    return {"states": int(before.size), "nc_before": float(before.mean()), "nc_after": float(after.mean()),
+            "delta": float((after - before).mean()), "improved": float((after > before + 1e-3).mean())}

@@ -1,0 +1,103 @@
+"""Summaries of evaluation records (REFERENCE §2: final-step and max-so-far), and the files they go to."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+COLUMNS = [  # (key, header, format)
+    ("episodes", "episodes", "{:d}"),
+    ("nc_final", "NC final", "{:.3f}"),
+    ("nc_max", "NC max", "{:.3f}"),
+    ("ni_final", "NI final", "{:.3f}"),
+    ("ni_max", "NI max", "{:.3f}"),
+    ("iou_final", "IoU final", "{:.3f}"),
+    ("iou_max", "IoU max", "{:.3f}"),
+    ("success_final", "success final", "{:.1%}"),
+    ("success_any", "success any step", "{:.1%}"),
+    ("steps_to_success", "steps to success", "{:.1f}"),
+    ("plan_ms", "ms/action", "{:.1f}"),
+]
+
+
+def summarise(rec: dict, tiers: list[str] | None = None) -> dict:
+    """Per-agent numbers from a record: means over episodes of the final and max-so-far values."""
+    nc, ni, iou, ok = rec["nc"], rec["ni"], rec["iou"], rec["success"].astype(bool)
+    after = ok[:, 1:]  # success reached by an action (observations 1..T)
+    hit = after.any(1)
+    first = np.where(hit, after.argmax(1) + 1, -1)
+    out = {
+        "episodes": int(nc.shape[0]),
+        "nc_initial": float(nc[:, 0].mean()),
+        "nc_final": float(nc[:, -1].mean()),
+        "nc_max": float(nc.max(1).mean()),
+        "ni_final": float(ni[:, -1].mean()),
+        "ni_max": float(ni.max(1).mean()),
+        "iou_final": float(iou[:, -1].mean()),
+        "iou_max": float(iou.max(1).mean()),
+        "success_final": float(ok[:, -1].mean()),
+        "success_any": float(hit.mean()),
+        "successes_final": int(ok[:, -1].sum()),
+        "successes_any": int(hit.sum()),
+        "steps_to_success": float(np.median(first[hit])) if hit.any() else float("nan"),
+        "plan_ms": float(np.median(rec["plan_ms"])),
+    }
+    if tiers is not None:
+        t = np.asarray(tiers)
+        out["nc_final_by_tier"] = {k: float(nc[t == k, -1].mean()) for k in dict.fromkeys(tiers)}
+    return out
+
+
+def _fmt(fmt: str, v) -> str:
+    if isinstance(v, float) and not np.isfinite(v):
+        return "–"
+    return fmt.format(v)
+
+
+def markdown(results: dict[str, dict]) -> str:
+    lines = []
+    for set_name, agents in results.items():
+        lines += [f"**{set_name}**", "", "| agent | " + " | ".join(h for _, h, _ in COLUMNS) + " |",
+                  "|---|" + "---|" * len(COLUMNS)]
+        for name, row in agents.items():
+            lines.append(f"| {name} | " + " | ".join(_fmt(f, row[k]) for k, _, f in COLUMNS) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot(curves: dict[str, dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(curves), figsize=(5 * len(curves), 3.6), squeeze=False)
+    for ax, (set_name, agents) in zip(axes[0], curves.items()):
+        for name, c in agents.items():
+            ax.plot(np.arange(len(c)), c, marker=".", label=name)
+        ax.set(title=f"{set_name}: mean NC per step", xlabel="actions taken", ylabel="NC", ylim=(0, 1.05))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write(results: dict[str, dict], curves: dict[str, dict], out: Path) -> list[Path]:
+    """results.json, results.csv, results.md and nc_per_step.png under ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    files = [out / "results.json", out / "results.csv", out / "results.md", out / "nc_per_step.png"]
+    files[0].write_text(json.dumps(results, indent=1))
+    with files[1].open("w", newline="") as f:
+        w = csv.writer(f)
+        keys = [k for k, _, _ in COLUMNS] + ["nc_initial", "successes_final", "successes_any"]
+        w.writerow(["set", "agent"] + keys)
+        for set_name, agents in results.items():
+            for name, row in agents.items():
+                w.writerow([set_name, name] + [row[k] for k in keys])
+    files[2].write_text(markdown(results))
+    plot(curves, files[3])
+    return files
