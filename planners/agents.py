@@ -66,7 +66,19 @@ class MPCAgent:
 
     def __init__(self, name: str, checkpoint, cem_cfg: CEMConfig, image_size: int, window: int):
         model, cfg, step = load_planner_model(checkpoint, image_size)
-        self.name, self.checkpoint, self.step = name, str(checkpoint), step
+        self._setup(name, model, cfg, cem_cfg, window)
+        self.checkpoint, self.step = str(checkpoint), step
+
+    @classmethod
+    def from_model(cls, name: str, model, model_cfg, cem_cfg: CEMConfig, window: int) -> MPCAgent:
+        """An agent around an in-memory model (benchmarks, notebooks); no checkpoint involved."""
+        agent = cls.__new__(cls)
+        agent._setup(name, model, model_cfg, cem_cfg, window)
+        agent.checkpoint, agent.step = None, None
+        return agent
+
+    def _setup(self, name, model, cfg, cem_cfg, window):
+        self.name = name
         self.kind = cfg.model.kind
         self.planner = WorldModelPlanner(model, cfg, cem_cfg, window)
         self.history = History(window)

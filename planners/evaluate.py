@@ -131,7 +131,7 @@ def evaluate(cfg: EvalConfig, agents: list[str], out, progress: bool = True, vid
     if videos:
         from planners.video import render_videos
 
-        files += render_videos(cfg, out, names)
+        files += render_videos(cfg, out, names, reuse=True, log=log)
     for line in report.markdown(results).splitlines():
         log(line)
     log("wrote " + ", ".join(str(f) for f in files))

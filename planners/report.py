@@ -42,7 +42,7 @@ def summarise(rec: dict, tiers: list[str] | None = None) -> dict:
         "success_any": float(hit.mean()),
         "successes_final": int(ok[:, -1].sum()),
         "successes_any": int(hit.sum()),
-        "steps_to_success": float(np.median(first[hit])) if hit.any() else float("nan"),
+        "steps_to_success": float(np.median(first[hit])) if hit.any() else None,  # None: never succeeded
         "plan_ms": float(np.median(rec["plan_ms"])),
     }
     if tiers is not None:
@@ -52,9 +52,7 @@ def summarise(rec: dict, tiers: list[str] | None = None) -> dict:
 
 
 def _fmt(fmt: str, v) -> str:
-    if isinstance(v, float) and not np.isfinite(v):
-        return "–"
-    return fmt.format(v)
+    return "–" if v is None else fmt.format(v)
 
 
 def markdown(results: dict[str, dict]) -> str:
@@ -97,7 +95,7 @@ def write(results: dict[str, dict], curves: dict[str, dict], out: Path) -> list[
         w.writerow(["set", "agent"] + keys)
         for set_name, agents in results.items():
             for name, row in agents.items():
-                w.writerow([set_name, name] + [row[k] for k in keys])
+                w.writerow([set_name, name] + ["" if row[k] is None else row[k] for k in keys])
     files[2].write_text(markdown(results))
     plot(curves, files[3])
     return files

@@ -1,6 +1,7 @@
 """Episode videos from evaluation records: the episode is re-executed from its initial key and recorded actions.
 
-Re-execution is bit-identical on the CPU (a batch equals its envs one by one, tested in simcloth); on a GPU,
+The whole eval batch is re-executed (the same batch size as the eval: XLA may round a batch of another size
+differently, and cloth contact amplifies one ulp), which is bit-identical on the CPU; on a GPU,
 self-collision's atomics may make a replay drift slightly, so the caption shows the recorded NC and a warning is
 printed when the replay's final NC differs by more than 0.01.
 """
@@ -26,34 +27,41 @@ def episode_frames(cfg: EvalConfig, set_index: int, evalset: dict, rec: dict, ep
                    log=print) -> np.ndarray:
     """(F, size, size or 2·size, 3) uint8 frames of one recorded episode."""
     v = cfg.video
-    env = env_for(cfg, set_index, 1)
-    state = env.reset(set_keys(evalset)[episode : episode + 1])
-    actions, nc = rec["actions"][episode], rec["nc"][episode]
+    n = len(evalset["keys"])
+    env = env_for(cfg, set_index, n)  # the eval's batch: a batch of another size may round differently
+    view = env_for(cfg, set_index, 1)  # renders the one episode (rendering is a pure function of the pose)
+    state = env.reset(set_keys(evalset))
+    actions, nc = rec["actions"], rec["nc"][episode]
     imagined = rec.get("imagined")
+    params = {k: x[episode : episode + 1] for k, x in state.params.items()}
     frames = []
 
     def add(img, action, text, pred=None, pred_text=""):
         img = video.caption(video.draw_action(img, action) if action is not None else img, text)
         if imagined is not None:
-            blank = np.zeros((v.size, v.size, 3), np.uint8)
-            side = blank if pred is None else _panel(pred, v.size, pred_text)
+            side = np.zeros((v.size, v.size, 3), np.uint8) if pred is None else _panel(pred, v.size, pred_text)
             img = np.concatenate([img, side], 1)
         frames.append(img)
 
-    still = lambda s: np.asarray(env.render(s, size=v.size, supersample=1))[0]
+    def still(s):
+        tip, gap = s.info["gripper_tip"][episode : episode + 1], s.info["gripper_gap"][episode : episode + 1]
+        return np.asarray(view.render_frame(params, s.x[episode : episode + 1], tip, gap, size=v.size,
+                                           supersample=1))[0]
+
     for _ in range(v.fps // 2):
         add(still(state), None, f"{label}  start  NC {nc[0]:.2f}")
-    for t, a in enumerate(actions):
-        new, r = env.step_with_frames(state, a[None], every=v.every)
+    for t in range(actions.shape[1]):
+        a = actions[episode, t]
+        new, r = env.step_with_frames(state, actions[:, t], every=v.every, envs=[episode])
         pred = None if imagined is None else imagined[episode, t]
         for f in range(len(r["positions"])):
-            img = np.asarray(env.render_frame(state.params, r["positions"][f], r["tip"][f], r["gap"][f],
+            img = np.asarray(view.render_frame(params, r["positions"][f], r["tip"][f], r["gap"][f],
                                               size=v.size, supersample=1))[0]
-            add(img, a, f"{label}  {t + 1}/{len(actions)}  NC {nc[t]:.2f}", pred, "imagined next")
+            add(img, a, f"{label}  {t + 1}/{actions.shape[1]}  NC {nc[t]:.2f}", pred, "imagined next")
         state = new
     for _ in range(v.fps):
-        add(still(state), None, f"{label}  done  NC {nc[-1]:.2f}", None)
-    got = float(state.metrics["nc"][0])
+        add(still(state), None, f"{label}  done  NC {nc[-1]:.2f}")
+    got = float(state.metrics["nc"][episode])
     if abs(got - nc[-1]) > 0.01:
         log(f"  note: replayed episode {episode} ends at NC {got:.3f}, recorded {nc[-1]:.3f} (non-deterministic "
             "device?)")
@@ -61,8 +69,9 @@ def episode_frames(cfg: EvalConfig, set_index: int, evalset: dict, rec: dict, ep
 
 
 def render_videos(cfg: EvalConfig, out, agents: list[str], episodes=None, set_name: str | None = None,
-                  log=print) -> list[Path]:
-    """One mp4 per agent and episode (``cfg.video.episodes`` of the first set by default) from the records."""
+                  reuse: bool = False, log=print) -> list[Path]:
+    """One mp4 per agent and episode (``cfg.video.episodes`` of the first set by default) from the records;
+    ``reuse`` keeps an mp4 that is newer than its record."""
     out = Path(out)
     set_name = set_name or cfg.sets[0].name
     names = [s.name for s in cfg.sets]
@@ -80,6 +89,9 @@ def render_videos(cfg: EvalConfig, out, agents: list[str], episodes=None, set_na
         for ep in (cfg.video.episodes if episodes is None else episodes):
             if not 0 <= ep < len(rec["nc"]):
                 raise ValueError(f"episode {ep} is not in set {set_name!r} (0..{len(rec['nc']) - 1})")
-            frames = episode_frames(cfg, si, evalset, rec, ep, name, log=log)
-            files.append(video.write_mp4(out / "videos" / f"{name}-{set_name}-ep{ep}.mp4", frames, fps=cfg.video.fps))
+            mp4 = out / "videos" / f"{name}-{set_name}-ep{ep}.mp4"
+            if not (reuse and mp4.exists() and mp4.stat().st_mtime >= path.stat().st_mtime):
+                frames = episode_frames(cfg, si, evalset, rec, ep, name, log=log)
+                video.write_mp4(mp4, frames, fps=cfg.video.fps)
+            files.append(mp4)
     return files

@@ -439,19 +439,21 @@ class ClothEnv:
         boxes = self.gripper_boxes(state.info["gripper_tip"], state.info["gripper_gap"]) if gripper else None
         return self._render(state.x, state.params, size, supersample, boxes)["rgb"]
 
-    def step_with_frames(self, state: State, actions, every: int = 2) -> tuple[State, dict[str, np.ndarray]]:
+    def step_with_frames(self, state: State, actions, every: int = 2, envs=None) -> tuple[State, dict[str, np.ndarray]]:
         """``step`` that also records the cloth and jaw every ``every`` control steps, for videos.
 
-        Returns the new state and ``positions`` (F, E, N, 3), ``tip`` (F, E, 3), ``gap`` (F, E) as NumPy arrays.
-        Not jit-able (it records from the host); envs that settled early keep their final pose.
+        Returns the new state and ``positions`` (F, E', N, 3), ``tip`` (F, E', 3), ``gap`` (F, E') as NumPy arrays
+        for the envs ``envs`` (default: all E). Not jit-able (it records from the host); envs that settled early
+        keep their final pose.
         """
         actions = jnp.asarray(actions, jnp.float32)
         check_actions(np.asarray(actions))
         frames: list[tuple[int, np.ndarray]] = []
+        envs = np.arange(self.num_envs) if envs is None else np.asarray(envs, int)
 
         def record(k, x):
             if k % every == 0:
-                frames.append((k, x.numpy().reshape(self.num_envs, self.num_particles, 3).copy()))
+                frames.append((k, x.numpy().reshape(self.num_envs, self.num_particles, 3)[envs].copy()))
 
         self._on_step = record
         try:
@@ -464,8 +466,8 @@ class ClothEnv:
         ks = np.minimum([k for k, _ in frames], tip.shape[1] - 1)
         return new, {
             "positions": np.stack([f for _, f in frames]),
-            "tip": tip[:, ks].transpose(1, 0, 2),
-            "gap": gap[:, ks].T,
+            "tip": tip[envs][:, ks].transpose(1, 0, 2),
+            "gap": gap[envs][:, ks].T,
         }
 
     def render_frame(self, params, positions, tip=None, gap=None, size: int = 512, supersample: int = 2):

@@ -37,7 +37,9 @@ def read_mp4(path: str | Path) -> np.ndarray:
     import imageio_ffmpeg
 
     reader = imageio_ffmpeg.read_frames(str(path))
-    meta = reader.__next__()
+    with warnings.catch_warnings():  # as in write_mp4: ffmpeg is exec'd right after the fork
+        warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
+        meta = reader.__next__()
     w, h = meta["size"]
     return np.stack([np.frombuffer(f, np.uint8).reshape(h, w, 3) for f in reader])
 
@@ -66,6 +68,8 @@ def caption(frame: np.ndarray, text: str) -> np.ndarray:
     bar = max(14, h // 14)
     out[h - bar :] = (0.35 * out[h - bar :]).astype(np.uint8)
     scale = bar / 30.0
+    width = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0]
+    scale *= min(1.0, (w - 8) / max(width, 1))  # shrink a long caption to fit the frame
     cv2.putText(out, text, (4, h - bar // 4 - 1), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255),
                 max(1, int(round(scale * 1.5))), cv2.LINE_AA)
     return out

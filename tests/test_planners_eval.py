@@ -99,7 +99,7 @@ def test_missing_and_mismatched_checkpoints_are_clear_errors(runs, tmp_path):
 
 
 def test_tiny_live_eval_end_to_end(runs, tmp_path):
-    cfg = eval_config(TINY)
+    cfg = eval_config(TINY, ["steps=4", "sets=[{name: main, episodes: 3, candidates: 6}]"])
     out = tmp_path / "eval"
     agents = ["random", "oracle", f"rssm={runs / 'rssm'}", f"tssm={runs / 'tssm'}"]
     logs: list[str] = []

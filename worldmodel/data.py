@@ -215,11 +215,11 @@ class HostStream:
 
 
 def load_dataset(path, split: str, image: ImageConfig) -> dict[str, np.ndarray]:
-    """Episodes of one split of a datagen dataset, as NumPy arrays (E, T, ...)."""
+    """Episodes of one split (``train``, ``val``, ``eval``, or ``all``) of a datagen dataset, as NumPy arrays."""
     from datagen.store import open_dataset  # the one package of ours that worldmodel may use
 
     ds = open_dataset(path)
-    idx = np.asarray(ds.split(split))
+    idx = np.arange(ds.num_episodes) if split == "all" else np.asarray(ds.split(split))
     if idx.size == 0:
         raise DataError(f"{path}: split {split!r} has no episodes")
     return ds.load(fields=required_fields(image), episodes=idx)

@@ -97,9 +97,10 @@ class GRUCell(nnx.Module):
         self.ih = nnx.Linear(in_dim, 3 * hidden, rngs=rngs)
         self.hh = nnx.Linear(hidden, 3 * hidden, kernel_init=nnx.initializers.orthogonal(), rngs=rngs)
 
-    def __call__(self, x, h):
+    def __call__(self, x, h, hh=None):
+        """``hh``: ``self.hh(h)`` if already computed (it broadcasts: one shared state, many inputs)."""
         xr, xz, xn = jnp.split(self.ih(x), 3, axis=-1)
-        hr, hz, hn = jnp.split(self.hh(h), 3, axis=-1)
+        hr, hz, hn = jnp.split(self.hh(h) if hh is None else hh, 3, axis=-1)
         r = jax.nn.sigmoid(xr + hr)
         z = jax.nn.sigmoid(xz + hz)
         n = jnp.tanh(xn + r * hn)

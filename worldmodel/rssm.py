@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from worldmodel import dists
-from worldmodel.base import WorldModel, broadcast_context, segment_starts
+from worldmodel.base import WorldModel, segment_starts
 from worldmodel.config import ACTION_DIM, ModelConfig
 from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, GRUCell
 
@@ -91,7 +91,7 @@ class RSSM(WorldModel):
 
     def imagine(self, context, actions, key=None):
         B, K = actions.shape[:2]
-        context = broadcast_context(context, B)
+        noise = self._noise(key, B, K)
 
         def step(carry, xs):
             h, z = carry
@@ -101,9 +101,17 @@ class RSSM(WorldModel):
             z = dists.sample_with(prior, eps)
             return (h, z), {"deter": h, "stoch": z, **prior}
 
-        xs = (jnp.swapaxes(actions, 0, 1), self._noise(key, B, K))
-        _, states = jax.lax.scan(step, (context["deter"], context["stoch"]), xs)
-        return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), states)
+        # First step: a shared (batch-1) context's hidden projection is computed once, not per candidate.
+        h0, z0 = context["deter"], context["stoch"]
+        x = jax.nn.relu(self.embed_state_action(jnp.concatenate([jnp.broadcast_to(z0, (B,) + z0.shape[1:]),
+                                                                 actions[:, 0]], -1)))
+        h = self.gru(x, jnp.broadcast_to(h0, (B,) + h0.shape[1:]), hh=self.gru.hh(h0))
+        prior = self._prior(h)
+        z = dists.sample_with(prior, noise[0])
+        first = {"deter": h, "stoch": z, **prior}
+        xs = (jnp.swapaxes(actions[:, 1:], 0, 1), noise[1:])
+        _, rest = jax.lax.scan(step, (h, z), xs)
+        return jax.tree.map(lambda f, r: jnp.concatenate([f[:, None], jnp.swapaxes(r, 0, 1)], 1), first, rest)
 
     def overshoot(self, post, actions, is_first, distance: int, key=None):
         """Latent overshooting KLs: for d = 2..distance, KL(sg q_{t+d} || p(z_{t+d} | q_t, a_{t+1..t+d})).

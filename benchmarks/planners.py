@@ -1,0 +1,120 @@
+"""Planner speed: ms per action of the full CEM (5000 x 100, horizon 1) through the full-size RSSM and TSSM, and
+the wall time of a live evaluation (episodes x steps) per agent.
+
+Prints one JSON object per measurement; compilation is timed separately. Models are freshly initialised (speed
+does not depend on the weights).
+
+    python benchmarks/planners.py --models rssm tssm                       # ms/action, 1 env
+    python benchmarks/planners.py --models rssm --envs 40 --repeats 3      # one batched step for 40 envs
+    python benchmarks/planners.py --live --episodes 40 --steps 20          # live eval wall time per agent
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from planners.agents import MPCAgent, OracleAgent, ScriptedAgent  # noqa: E402
+from planners.cem import CEMConfig  # noqa: E402
+from planners.evaluate import run_episodes  # noqa: E402
+from planners.mpc import History, WorldModelPlanner  # noqa: E402
+from simcloth import make_env, policies  # noqa: E402
+from worldmodel.config import load_config  # noqa: E402
+from worldmodel.models import build_model  # noqa: E402
+from worldmodel.synthetic import episodes  # noqa: E402
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "worldmodel"
+
+
+def _device():
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '?')}"
+
+
+def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int) -> dict:
+    cfg = load_config(CONFIGS / f"{name}.yaml")
+    planner = WorldModelPlanner(build_model(cfg.model), cfg, cem, window=21)
+    eps = episodes(n=envs, T=observed, size=64, seed=0)
+    hist = History(21)
+    obs = lambda t: {k: eps[k][:, t] for k in ("rgb", "depth", "mask")}  # noqa: E731
+    hist.reset(planner.images(obs(0)))
+    for t in range(1, observed):
+        hist.append(eps["action"][:, t - 1], planner.images(obs(t)))
+    img, act, first = hist.arrays()
+    masks = jnp.asarray(eps["mask"][:, -1])
+    t0 = time.perf_counter()
+    planner.plan(img, act, first, masks, jax.random.key(0))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        planner.plan(img, act, first, masks, jax.random.key(i + 1))
+        times.append(time.perf_counter() - t0)
+    step_ms = 1e3 * float(np.median(times))
+    return {"bench": "plan", "model": name, "envs": envs, "population": cem.population,
+            "iterations": cem.iterations, "horizon": cem.horizon, "observed_steps": observed,
+            "compile_s": round(compile_s, 2), "step_ms_median": round(step_ms, 2),
+            "ms_per_action": round(step_ms / envs, 2), "repeats": repeats, "device": _device()}
+
+
+def bench_live(agent_names, episodes_n: int, steps: int, cem: CEMConfig, resolution: int) -> list[dict]:
+    overrides = {} if resolution == 64 else {"garment_params": {"resolution": resolution}}
+    env = make_env("towel", num_envs=episodes_n, init="crumpled", **overrides)
+    t0 = time.perf_counter()
+    state = env.reset(jax.random.key(0))
+    reset_s = time.perf_counter() - t0
+    out = []
+    for name in agent_names:
+        if name in ("rssm", "tssm"):
+            cfg = load_config(CONFIGS / f"{name}.yaml")
+            agent = MPCAgent.from_model(name, build_model(cfg.model), cfg, cem, steps + 1)
+        elif name == "oracle":
+            agent = OracleAgent(env)
+        else:
+            agent = ScriptedAgent(name, env, policies.random_action)
+        t0 = time.perf_counter()
+        rec = run_episodes(env, agent, state, steps, jax.random.key(1), progress=False)
+        wall = time.perf_counter() - t0
+        out.append({"bench": "live", "agent": name, "episodes": episodes_n, "steps": steps,
+                    "resolution": resolution, "reset_s": round(reset_s, 2), "wall_s": round(wall, 2),
+                    "plan_ms_per_action_median": round(float(np.median(rec["plan_ms"])), 2),
+                    "final_nc": round(float(rec["nc"][:, -1].mean()), 3), "device": _device()})
+    return out
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--models", nargs="+", default=["rssm", "tssm"])
+    p.add_argument("--envs", type=int, nargs="+", default=[1])
+    p.add_argument("--population", type=int, default=5000)
+    p.add_argument("--iterations", type=int, default=100)
+    p.add_argument("--horizon", type=int, default=1)
+    p.add_argument("--observed", type=int, default=10, help="observed history length when planning")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--live", action="store_true", help="time a live evaluation instead")
+    p.add_argument("--agents", nargs="+", default=["random", "oracle", "rssm", "tssm"])
+    p.add_argument("--episodes", type=int, default=40)
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--resolution", type=int, default=64, help="towel particles per side (live)")
+    args = p.parse_args()
+    cem = CEMConfig(population=args.population, iterations=args.iterations, horizon=args.horizon)
+    if args.live:
+        for row in bench_live(args.agents, args.episodes, args.steps, cem, args.resolution):
+            print(json.dumps(row), flush=True)
+        return
+    for name in args.models:
+        for envs in args.envs:
+            print(json.dumps(bench_plan(name, envs, cem, args.observed, args.repeats)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
