@@ -4,14 +4,16 @@ Model: particles joined by stretch/shear and bend distance constraints, solved w
 substeps, one Gauss-Seidel sweep each; Macklin et al. 2019, "Small Steps in Physics Simulation"). Every substep
 predicts positions under gravity, sweeps the constraints colour by colour (no two constraints of a colour share a
 particle: one launch per colour on the GPU, the same order serially in one launch per env on the CPU), applies
-long-range attachments to a grasped particle, resolves particle self-collision (``wp.HashGrid``), one-way
+long-range attachments to a grasped particle, resolves particle self-collision (a per-env spatial hash), one-way
 collision with the gripper's finger boxes and table contact with Coulomb friction in one Jacobi pass, then derives
 velocities from the position change. Contact pushes are capped per substep so a deep overlap never launches the
 cloth. No float atomics touch positions, so a batch is bit-identical to its envs stepped alone on the CPU.
 
 All envs share one topology; env e owns particles ``[e*N, (e+1)*N)`` of flat arrays. Per-env parameters (scale,
-inverse mass, compliance, friction) are arrays of length E. For the hash grid, env e's particles are shifted by a
-per-env offset so envs never share a cell; distances are always computed in unshifted coordinates.
+inverse mass, compliance, friction) are arrays of length E. Self-collision hashes each particle's cell into its own
+env's table (key = env · T + hash(cell) mod T, T ≥ 2N), radix-sorts the keys and looks up the 27 neighbour cells'
+ranges: envs never share a bucket, so the cost per query does not grow with the batch. (``wp.HashGrid`` wraps cell
+coordinates modulo its dimensions, which made every env of a batch land in the same buckets.)
 
 One call of :meth:`ClothSolver.simulate` runs one primitive: control steps follow a precomputed gripper trajectory
 (finger poses interpolated linearly across substeps), particles in the jaw are attached when it closes and
@@ -31,7 +33,6 @@ from clothwm.config import check
 from simcloth.topology import SpringTable, color_constraints, particle_spacing, springs_rest
 
 
-ENV_SPACING = 4.0  # metres between env tiles in the hash grid (cloth stays within a couple of metres of its origin)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,9 +72,16 @@ class ClothConfig:
 
 
 @wp.func
-def _env_offset(e: int):
-    cols = 64
-    return wp.vec3(float(e % cols) * ENV_SPACING, float(e // cols) * ENV_SPACING, 0.0)
+def _cell_key(e: int, cx: int, cy: int, cz: int, table: int):
+    """Bucket of cell (cx, cy, cz) in env e's table of ``table`` (a power of two) buckets."""
+    h = (wp.uint32(cx) * wp.uint32(73856093)) ^ (wp.uint32(cy) * wp.uint32(19349663)) ^ (
+        wp.uint32(cz) * wp.uint32(83492791))
+    return e * table + wp.int32(h & wp.uint32(table - 1))
+
+
+@wp.func
+def _cell_of(q: wp.vec3, inv_cell: float):
+    return wp.vec3i(int(wp.floor(q[0] * inv_cell)), int(wp.floor(q[1] * inv_cell)), int(wp.floor(q[2] * inv_cell)))
 
 
 @wp.func
@@ -118,9 +126,30 @@ def _predict(
 
 
 @wp.kernel
-def _shift(p: wp.array(dtype=wp.vec3), n: int, shifted: wp.array(dtype=wp.vec3)):
+def _hash_keys(p: wp.array(dtype=wp.vec3), n: int, inv_cell: float, table: int, keys: wp.array(dtype=wp.int32),
+               vals: wp.array(dtype=wp.int32)):
     i = wp.tid()
-    shifted[i] = p[i] + _env_offset(i // n)
+    c = _cell_of(p[i], inv_cell)
+    keys[i] = _cell_key(i // n, c[0], c[1], c[2], table)
+    vals[i] = i
+
+
+@wp.kernel
+def _hash_clear(start: wp.array(dtype=wp.int32), end: wp.array(dtype=wp.int32)):
+    b = wp.tid()
+    start[b] = 0
+    end[b] = 0
+
+
+@wp.kernel
+def _hash_ranges(keys: wp.array(dtype=wp.int32), m: int, start: wp.array(dtype=wp.int32),
+                 end: wp.array(dtype=wp.int32)):
+    s = wp.tid()
+    k = keys[s]
+    if s == 0 or keys[s - 1] != k:
+        start[k] = s
+    if s == m - 1 or keys[s + 1] != k:
+        end[k] = s + 1
 
 
 @wp.func
@@ -231,7 +260,6 @@ def _tether(
 def _collide(
     x: wp.array(dtype=wp.vec3),
     p: wp.array(dtype=wp.vec3),
-    shifted: wp.array(dtype=wp.vec3),
     rest_pos: wp.array(dtype=wp.vec3),
     attached: wp.array(dtype=wp.int32),
     frozen: wp.array(dtype=wp.int32),
@@ -242,7 +270,11 @@ def _collide(
     tip: wp.array2d(dtype=wp.vec3),
     gap: wp.array2d(dtype=float),
     finger_half: wp.vec3,
-    grid: wp.uint64,
+    sorted_ids: wp.array(dtype=wp.int32),
+    bucket_start: wp.array(dtype=wp.int32),
+    bucket_end: wp.array(dtype=wp.int32),
+    inv_cell: float,
+    table: int,
     self_collision: int,
     n: int,
     k: int,
@@ -265,12 +297,14 @@ def _collide(
     if self_collision != 0:
         push = wp.vec3(0.0)
         ncontact = float(0.0)
-        qi = shifted[i]
         disp_i = p[i] - x[i]
-        query = wp.hash_grid_query(grid, qi, h)
-        j = int(0)
-        while wp.hash_grid_query_next(query, j):
-            if j != i and j // n == e:
+        c = _cell_of(pi, inv_cell)
+        for nb in range(27):
+            b = _cell_key(e, c[0] + nb % 3 - 1, c[1] + (nb // 3) % 3 - 1, c[2] + nb // 9 - 1, table)
+            for s in range(bucket_start[b], bucket_end[b]):
+                j = sorted_ids[s]
+                if j == i:
+                    continue
                 d = p[i] - p[j]
                 dist = wp.length(d)
                 if dist < h and dist > 1.0e-9:
@@ -483,7 +517,6 @@ class ClothSolver:
         self.p = wp.zeros(m, dtype=wp.vec3, device=dev)
         self.p2 = wp.zeros(m, dtype=wp.vec3, device=dev)
         self.x_start = wp.zeros(m, dtype=wp.vec3, device=dev)
-        self.shifted = wp.zeros(m, dtype=wp.vec3, device=dev)
         self.attached = wp.zeros(m, dtype=wp.int32, device=dev)
         self.attach_offset = wp.zeros(m, dtype=wp.vec3, device=dev)
         self.max_speed_env = wp.zeros(num_envs, dtype=float, device=dev)
@@ -491,7 +524,13 @@ class ClothSolver:
         self.since = wp.zeros(num_envs, dtype=wp.int32, device=dev)
         self.anchor = wp.zeros(num_envs, dtype=wp.int32, device=dev)
         self.geodesic = wp.array(geodesic.astype(np.float16), dtype=wp.float16, device=dev)
-        self.grid = wp.HashGrid(32, 32, 32, device=dev) if cfg.self_collision else None
+        # self-collision hash: per-env tables of a power of two >= 2N buckets; sort buffers are 2m (radix sort)
+        self.table = 1 << max(4, int(np.ceil(np.log2(2 * self.n))))
+        tb = num_envs * self.table if cfg.self_collision else 1
+        self.hash_keys = wp.zeros(2 * m if cfg.self_collision else 1, dtype=wp.int32, device=dev)
+        self.hash_ids = wp.zeros(2 * m if cfg.self_collision else 1, dtype=wp.int32, device=dev)
+        self.bucket_start = wp.zeros(tb, dtype=wp.int32, device=dev)
+        self.bucket_end = wp.zeros(tb, dtype=wp.int32, device=dev)
 
     def simulate(
         self,
@@ -543,11 +582,18 @@ class ClothSolver:
         else:
             constraints = [wp.launch(_constraints, dim=num_envs * count, inputs=cons_args + [0, first, count], **rec)
                            for first, count in self.colors]
-        use_grid = self.grid is not None
-        shift = wp.launch(_shift, dim=m, inputs=[self.p, n], outputs=[self.shifted], **rec)
-        collide = wp.launch(_collide, dim=m, inputs=[x, self.p, self.shifted, self.rest_pos, self.attached, frozen,
+        use_grid = cfg.self_collision
+        inv_cell = 1.0 / h  # cell = contact distance of an unscaled cloth: the 27 neighbour cells cover it
+        keys = wp.launch(_hash_keys, dim=m, inputs=[self.p, n, inv_cell, self.table],
+                         outputs=[self.hash_keys, self.hash_ids], **rec)
+        clear = wp.launch(_hash_clear, dim=self.bucket_start.shape[0], inputs=[self.bucket_start, self.bucket_end],
+                          **rec)
+        ranges = wp.launch(_hash_ranges, dim=m, inputs=[self.hash_keys, m, self.bucket_start, self.bucket_end],
+                           **rec)
+        collide = wp.launch(_collide, dim=m, inputs=[x, self.p, self.rest_pos, self.attached, frozen,
                                                      pr["scale"], pr["table_mu"], pr["self_mu"], fingers_on, tip, gap,
-                                                     self.finger_half, self.grid.id if use_grid else wp.uint64(0),
+                                                     self.finger_half, self.hash_ids, self.bucket_start,
+                                                     self.bucket_end, inv_cell, self.table,
                                                      int(use_grid), n, 0, 0.0, h, cfg.separation_speed * sub_dt,
                                                      self.layer_dz],
                             outputs=[self.p2], **rec)
@@ -574,8 +620,10 @@ class ClothSolver:
                 tether.launch()
                 grid_now = use_grid and s % cfg.self_collision_every == 0
                 if grid_now:
-                    shift.launch()
-                    self.grid.build(self.shifted, h)
+                    keys.launch()
+                    wp.utils.radix_sort_pairs(self.hash_keys, self.hash_ids, m)
+                    clear.launch()
+                    ranges.launch()
                 collide.set_param_by_name("self_collision", int(grid_now))
                 collide.launch()
                 update.launch()
