@@ -31,15 +31,16 @@ class ModelRun:
 
 @dataclasses.dataclass(frozen=True)
 class QuickstartConfig:
-    datagen: str = "configs/datagen/tiny.yaml"
+    datagen: str = "configs/datagen/tiny.yaml"  # datagen config of the training (and held-out) dataset
     datagen_set: tuple[str, ...] = ()  # overrides of the training dataset's config
     heldout_set: tuple[str, ...] = ("seed=1000", "episodes=2")  # a held-out dataset for the offline tables
+    # name -> a world model to train; each also becomes an MPC agent of the live evaluation
     models: dict[str, ModelRun] = dataclasses.field(default_factory=lambda: {
         "rssm": ModelRun("configs/worldmodel/rssm-tiny.yaml", 200),
         "tssm": ModelRun("configs/worldmodel/tssm-tiny.yaml", 200),
     })
-    eval: str = "configs/eval/tiny.yaml"
-    eval_set: tuple[str, ...] = ()
+    eval: str = "configs/eval/tiny.yaml"  # planners eval config of the live closed-loop evaluation
+    eval_set: tuple[str, ...] = ()  # overrides of the eval config
     agents: tuple[str, ...] = ("random", "oracle")  # plus one MPC agent per model
 
     def __post_init__(self):

@@ -54,8 +54,8 @@ def _check_ratios(ratios: dict[str, float], key: str) -> None:
 class GarmentConfig:
     """One garment kind of the mix (a simcloth template name) and its share of the episodes."""
 
-    kind: str
-    weight: float = 1.0
+    kind: str  # simcloth garment template name: towel, rect, tshirt, longsleeve, trousers, dress
+    weight: float = 1.0  # share of the episodes drawn with this kind; the weights of `garments` must sum to 1
 
     def __post_init__(self):
         check(re.fullmatch(r"[a-z][a-z0-9_]*", self.kind) is not None, "kind",
@@ -72,6 +72,7 @@ class PolicyConfig:
     image units (the action space spans [-1, 1]).
     """
 
+    # policy name -> share of episodes (sums to 1); the default is PlaNet-ClothPick's towel mix
     mix: dict[str, float] = dataclasses.field(default_factory=lambda: dict(TOWEL_MIX))
     oracle_stop_nc: float = 0.99  # the oracle stops acting once NC reaches this
     noisy_oracle_std: float = 0.1  # Gaussian std added to the oracle's pick and place (noisy_oracle)
@@ -94,15 +95,15 @@ class PolicyConfig:
 class DatagenConfig:
     """A whole dataset: seed, size, segmentation, episode shape, garment and policy mixes, simulator overrides."""
 
-    seed: int = 0
-    episodes: int = 4
-    episodes_per_segment: int = 2
+    seed: int = 0  # dataset seed; episode j is drawn from (seed, j) alone
+    episodes: int = 4  # episodes in the dataset
+    episodes_per_segment: int = 2  # episodes per stored segment (the unit of resuming, sharding and Ray tasks)
     episode_steps: int = 20  # actions per episode; observations = episode_steps + 1
-    image_size: int = 64
-    garments: tuple[GarmentConfig, ...] = (GarmentConfig("towel"),)
-    policy: PolicyConfig = PolicyConfig()
+    image_size: int = 64  # observation side in pixels (simcloth.make_env image_size)
+    garments: tuple[GarmentConfig, ...] = (GarmentConfig("towel"),)  # garment kinds and their shares
+    policy: PolicyConfig = PolicyConfig()  # scripted policy mix and noise
     flat_fraction: float = 0.1  # share of episodes that start from the flat cloth instead of a crumpled one
-    store_particles: bool = False
+    store_particles: bool = False  # also store (T, N, 3) particle positions (needed by planners' replay mode)
     compression_level: int = 3  # zstd level of every stored chunk
     sim: dict[str, Any] = dataclasses.field(default_factory=dict)  # simcloth.make_env overrides, checked there
 

@@ -47,7 +47,7 @@ class ScriptedAgent:
 
 
 class OracleAgent:
-    """The privileged keypoint-matching expert (an upper reference; reads particles and the flat pose)."""
+    """The privileged flattening expert, ``policies.flatten_action`` (an upper reference; reads particles)."""
 
     name = "oracle"
 

@@ -25,11 +25,11 @@ from clothwm.config import check
 class CEMConfig:
     """The defaults are ClothMaskPick-MPC's planner (REFERENCE §6)."""
 
-    population: int = 5000
-    iterations: int = 100
+    population: int = 5000  # candidates drawn per iteration (fixed; invalid ones are masked out)
+    iterations: int = 100  # CEM rounds: draw, score, refit the Gaussian
     elite_fraction: float = 0.1  # of the drawn population: 500 elites of 5000
-    horizon: int = 1
-    init_std: float = 1.0
+    horizon: int = 1  # actions per plan; only the first is executed (MPC)
+    init_std: float = 1.0  # std of the initial Gaussian in every action dimension
     pick_sampling: Literal["gaussian", "mask"] = "gaussian"  # "mask": first picks drawn from cloth pixels
     off_mask: Literal["exclude", "snap", "allow"] = "exclude"  # what happens to a first pick off the mask
     warm_start: bool = False  # start from the previous plan shifted by one step instead of mean 0

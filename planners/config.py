@@ -17,11 +17,11 @@ class EvalSetConfig:
     initial NC (LaGarNet's hard trials).
     """
 
-    name: str = "main"
+    name: str = "main"  # names the set's outputs (evalset-NAME.json, records/NAME/); unique per config
     garment: str | None = None  # None: the config's garment
-    episodes: int = 40
-    candidates: int = 120
-    select: Literal["spread", "hardest"] = "spread"
+    episodes: int = 40  # initial states (episodes per agent) in the set
+    candidates: int = 120  # seeded crumpled resets the set is chosen from
+    select: Literal["spread", "hardest"] = "spread"  # spread: evenly spaced initial-NC ranks; hardest: lowest NC
 
     def __post_init__(self):
         check(self.episodes >= 1, "episodes", "must be >= 1")
@@ -33,7 +33,7 @@ class EvalSetConfig:
 class VideoConfig:
     episodes: tuple[int, ...] = (0,)  # indices into the first eval set; one mp4 per agent and episode
     size: int = 256  # frame size of the real episode (the imagined panel is scaled to match)
-    fps: int = 12
+    fps: int = 12  # frame rate of the mp4 (the start is held fps / 2 frames, the end fps frames)
     every: int = 4  # record the cloth every N control steps of the gripper
 
     def __post_init__(self):
@@ -43,14 +43,14 @@ class VideoConfig:
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    garment: str = "towel"
-    seed: int = 0
+    garment: str = "towel"  # simcloth garment of every eval set that names none
+    seed: int = 0  # seeds the eval sets' candidate resets and the agents' random keys
     steps: int = 20  # actions per episode
     tiers: tuple[float, ...] = (0.45, 0.65)  # initial-NC boundaries: hard < 0.45 <= medium < 0.65 <= easy
-    sets: tuple[EvalSetConfig, ...] = (EvalSetConfig(),)
+    sets: tuple[EvalSetConfig, ...] = (EvalSetConfig(),)  # eval sets every agent runs on; [{}] = one default set
     sim: dict[str, Any] = dataclasses.field(default_factory=dict)  # simcloth.make_env overrides
-    cem: CEMConfig = CEMConfig()
-    video: VideoConfig = VideoConfig()
+    cem: CEMConfig = CEMConfig()  # the planner of the world-model MPC agents
+    video: VideoConfig = VideoConfig()  # which episodes are rendered as videos, and how
 
     def __post_init__(self):
         check(self.steps >= 1, "steps", "must be >= 1")

@@ -29,9 +29,9 @@ ACTION_DIM = 4
 class ImageConfig:
     """Which dataset fields are stacked (in order) into the model's input and output images."""
 
-    size: int = 64
-    inputs: tuple[str, ...] = ("rgb",)
-    outputs: tuple[str, ...] = ("rgb",)
+    size: int = 64  # image side in pixels: the dataset's image_size; the decoder must output this size
+    inputs: tuple[str, ...] = ("rgb",)  # fields stacked into the encoder input: rgb, depth, mask, goal_rgb, goal_mask
+    outputs: tuple[str, ...] = ("rgb",)  # fields stacked into the decoder's reconstruction target
     depth_range: tuple[float, float] = (1.0, 1.6)  # metres mapped linearly onto [-0.5, 0.5], clipped
 
     def __post_init__(self):
@@ -57,10 +57,10 @@ class ImageConfig:
 class EncoderConfig:
     """Conv stack (VALID padding); the flattened final map is the embedding."""
 
-    channels: tuple[int, ...] = (32, 64, 128, 256)
-    kernels: tuple[int, ...] = (4, 4, 4, 4)
-    stride: int = 2
-    act: Literal["relu", "elu"] = "relu"
+    channels: tuple[int, ...] = (32, 64, 128, 256)  # output channels of each conv layer
+    kernels: tuple[int, ...] = (4, 4, 4, 4)  # kernel size of each conv layer (one per channels entry)
+    stride: int = 2  # stride of every conv layer
+    act: Literal["relu", "elu"] = "relu"  # activation after every conv layer
 
     def __post_init__(self):
         check(len(self.channels) > 0, "channels", "needs at least one layer")
@@ -79,13 +79,13 @@ class EncoderConfig:
 class DecoderConfig:
     """Dense -> 1x1 map of ``embed`` channels -> transposed convs (``kernels``, one more than ``channels``)."""
 
-    embed: int = 1024
-    channels: tuple[int, ...] = (128, 64, 32)
-    kernels: tuple[int, ...] = (5, 5, 6, 6)
-    stride: int = 2
-    act: Literal["relu", "elu"] = "relu"
+    embed: int = 1024  # width of the dense layer, reshaped to a 1x1 map of this many channels
+    channels: tuple[int, ...] = (128, 64, 32)  # output channels of each transposed conv but the last (image channels)
+    kernels: tuple[int, ...] = (5, 5, 6, 6)  # kernel size of each transposed conv (len(channels) + 1 entries)
+    stride: int = 2  # stride of every transposed conv
+    act: Literal["relu", "elu"] = "relu"  # activation between transposed convs (none after the dense layer or the last)
     loss: Literal["mse", "nll"] = "mse"  # mse: squared error summed over pixels; nll: Gaussian with sigma
-    sigma: float = 0.5
+    sigma: float = 0.5  # fixed std of the Gaussian image likelihood (loss: nll)
 
     def __post_init__(self):
         check(self.embed > 0, "embed", "must be positive")
@@ -102,10 +102,10 @@ class DecoderConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RSSMConfig:
-    deter: int = 200
-    stoch: int = 30
-    hidden: int = 200
-    min_std: float = 0.1
+    deter: int = 200  # GRU (deterministic) state size
+    stoch: int = 30  # Gaussian latent (stochastic) state size
+    hidden: int = 200  # width of the state-action embedding and of the prior / posterior hidden layers
+    min_std: float = 0.1  # added to the softplus std of the prior and the posterior
 
     def __post_init__(self):
         for k in ("deter", "stoch", "hidden"):
@@ -115,15 +115,15 @@ class RSSMConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TSSMConfig:
-    d_model: int = 600
-    layers: int = 4
-    heads: int = 8
-    head_dim: int = 64
-    ffn: int = 1024
+    d_model: int = 600  # token and hidden-state width (even: sin / cos position blocks)
+    layers: int = 4  # transformer layers
+    heads: int = 8  # attention heads per layer
+    head_dim: int = 64  # width of each head (q, k, v are heads * head_dim wide)
+    ffn: int = 1024  # hidden width of each layer's ReLU feed-forward block
     hidden: int = 600  # posterior / prior MLP width
-    dropout: float = 0.1
-    attn_dropout: float = 0.0
-    stoch: Literal["gaussian", "categorical"] = "gaussian"
+    dropout: float = 0.1  # on the transformer input and each attention / FFN output (training only)
+    attn_dropout: float = 0.0  # on the attention probabilities (training only)
+    stoch: Literal["gaussian", "categorical"] = "gaussian"  # latent: Gaussian, or categoricals (straight-through)
     stoch_size: int = 32  # Gaussian dims, or number of categorical variables
     classes: int = 32  # categorical classes per variable
 
@@ -141,9 +141,9 @@ class TSSMConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RewardConfig:
-    layers: int = 2
-    units: int = 200
-    act: Literal["relu", "elu"] = "relu"
+    layers: int = 2  # hidden layers of the reward MLP (0: linear)
+    units: int = 200  # width of each hidden layer
+    act: Literal["relu", "elu"] = "relu"  # activation between layers
     loss: Literal["mse", "nll"] = "mse"  # nll: Gaussian with unit sigma
 
     def __post_init__(self):
@@ -167,13 +167,13 @@ _DEFAULTS = {
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    kind: Literal["rssm", "tssm"] = "tssm"
-    image: ImageConfig = ImageConfig()
-    encoder: EncoderConfig | None = None
-    decoder: DecoderConfig | None = None
-    reward: RewardConfig | None = None
-    rssm: RSSMConfig = RSSMConfig()
-    tssm: TSSMConfig = TSSMConfig()
+    kind: Literal["rssm", "tssm"] = "tssm"  # rssm: PlaNet-ClothPick's RSSM; tssm: the dissertation's TransDreamer TSSM
+    image: ImageConfig = ImageConfig()  # image size and the fields read and reconstructed
+    encoder: EncoderConfig | None = None  # conv encoder; null: the defaults of kind
+    decoder: DecoderConfig | None = None  # transposed-conv decoder; null: the defaults of kind
+    reward: RewardConfig | None = None  # reward MLP; null: the defaults of kind
+    rssm: RSSMConfig = RSSMConfig()  # transition sizes used when kind is rssm
+    tssm: TSSMConfig = TSSMConfig()  # transition sizes used when kind is tssm
 
     def __post_init__(self):
         for key, value in _DEFAULTS[self.kind].items():
@@ -206,13 +206,13 @@ class ModelConfig:
 class LossConfig:
     """Loss weights. Every term is a mean over (batch, time step); image terms are summed over a step's pixels."""
 
-    kl_scale: float = 1.0
+    kl_scale: float = 1.0  # weight of the balanced, free-nats-clipped KL term
     kl_balance: float = 0.8  # fraction of the KL gradient that trains the prior
     free_nats: float = 1.0  # applied to the batch-mean KL (each balancing side separately)
-    image_scale: float = 1.0
-    reward_scale: float = 1.0
+    image_scale: float = 1.0  # weight of the image reconstruction term
+    reward_scale: float = 1.0  # weight of the reward term
     overshooting_distance: int = 1  # RSSM latent overshooting; 1 = off
-    overshooting_scale: float = 0.1
+    overshooting_scale: float = 0.1  # weight of the overshooting KL term (overshooting_distance >= 2)
     overshooting_warmup: int = 0  # steps over which the overshooting KL ramps up linearly
 
     def __post_init__(self):
@@ -224,12 +224,12 @@ class LossConfig:
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
-    name: Literal["adam", "adamw"] = "adamw"
-    lr: float = 2e-4
+    name: Literal["adam", "adamw"] = "adamw"  # optax optimiser
+    lr: float = 2e-4  # learning rate (the start of the decay when lr_end is set)
     lr_end: float | None = None  # linear decay from lr to lr_end over decay_steps, then constant
-    decay_steps: int = 0
-    eps: float = 1e-5
-    weight_decay: float = 0.0
+    decay_steps: int = 0  # applied updates of the linear decay (needed when lr_end is set)
+    eps: float = 1e-5  # Adam epsilon
+    weight_decay: float = 0.0  # AdamW decoupled weight decay (name: adamw only)
     grad_clip: float = 1000.0  # global-norm clipping; 0 = off
 
     def __post_init__(self):
@@ -245,13 +245,13 @@ class OptimConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    batch: int = 50
-    seq_len: int = 50
+    batch: int = 50  # sequences per update (divisible by the number of devices)
+    seq_len: int = 50  # steps per sampled window; a window may run on into the next episodes
     augment: bool = True  # trajectory-level 90-degree rotations and flips
-    split: str = "train"
+    split: str = "train"  # dataset split trained on: train, val, eval or all
     in_memory: Literal["auto", "always", "never"] = "auto"  # device-resident dataset vs host streaming
     device_fraction: float = 0.5  # 'auto' keeps the dataset on device when it needs less than this share
-    prefetch: int = 2
+    prefetch: int = 2  # batches prepared ahead by the host thread when the dataset is streamed from host
 
     def __post_init__(self):
         check(self.batch >= 1, "batch", "must be >= 1")
@@ -262,13 +262,13 @@ class DataConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    steps: int = 50_000
-    seed: int = 0
-    log_every: int = 100
-    ckpt_every: int = 5_000
-    keep: int = 3
+    steps: int = 50_000  # total updates (worldmodel train --steps overrides it)
+    seed: int = 0  # parameter init, batch sampling and loss keys; a resumed run must keep it
+    log_every: int = 100  # updates between metrics.jsonl lines
+    ckpt_every: int = 5_000  # updates between checkpoints (the last update is always saved)
+    keep: int = 3  # checkpoints kept in the run directory
     max_nonfinite: int = 20  # consecutive skipped updates before training stops
-    tensorboard: bool = False
+    tensorboard: bool = False  # also log the metrics to RUN/tb for TensorBoard (the tensorboard extra)
 
     def __post_init__(self):
         check(self.steps >= 1, "steps", "must be >= 1")
@@ -280,11 +280,11 @@ class TrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class WorldModelConfig:
-    model: ModelConfig = ModelConfig()
-    loss: LossConfig = LossConfig()
-    optim: OptimConfig = OptimConfig()
-    data: DataConfig = DataConfig()
-    train: TrainConfig = TrainConfig()
+    model: ModelConfig = ModelConfig()  # the architecture
+    loss: LossConfig = LossConfig()  # loss weights
+    optim: OptimConfig = OptimConfig()  # optimiser and learning-rate schedule
+    data: DataConfig = DataConfig()  # training batches
+    train: TrainConfig = TrainConfig()  # the training loop: updates, seed, logging, checkpoints
 
     def __post_init__(self):
         check(self.model.kind == "rssm" or self.loss.overshooting_distance == 1, "loss.overshooting_distance",
