@@ -64,6 +64,7 @@ def run(cfg: QuickstartConfig, out, log=print) -> dict:
     from planners.evaluate import evaluate
     from worldmodel.config import load_config as wm_config
     from worldmodel.data import load_dataset
+    from worldmodel.checkpoint import latest_step
     from worldmodel.evaluate import evaluate_runs
     from worldmodel.train import train
 
@@ -85,14 +86,18 @@ def run(cfg: QuickstartConfig, out, log=print) -> dict:
     stage("2/4 world models (worldmodel train)")
     runs = {}
     for name, m in cfg.models.items():
+        runs[name] = out / name
+        done = latest_step(runs[name])
+        if done is not None and done >= m.steps:
+            log(f"{name}: reusing {runs[name]} ({done} updates)")
+            continue
         wcfg = wm_config(resolve(m.config), list(m.set))
         log(f"{name}: {m.steps} updates of {m.config}")
-        train(wcfg, load_dataset(data, wcfg.data.split, wcfg.model.image), out / name, steps=m.steps)
-        runs[name] = out / name
+        train(wcfg, load_dataset(data, wcfg.data.split, wcfg.model.image), runs[name], steps=m.steps)
 
     stage("3/4 offline tables (worldmodel eval)")
     tables = out / "offline" / "tables.json"
-    newest = max((p / "metrics.jsonl").stat().st_mtime for p in runs.values())
+    newest = max((p / "checkpoints").stat().st_mtime for p in runs.values())  # a new checkpoint step dir bumps it
     if tables.exists() and tables.stat().st_mtime >= newest:
         log(f"reusing {tables} (newer than every run)")
     else:

@@ -78,6 +78,14 @@ def _open(path, step: int | None):
     return mgr, step
 
 
+def latest_step(run_dir) -> int | None:
+    """The newest checkpointed step of a run directory (None when it has none)."""
+    ckdir = Path(run_dir).absolute() / "checkpoints"
+    if not ckdir.is_dir():
+        return None
+    return ocp.CheckpointManager(ckdir, item_names=("state", "config")).latest_step()
+
+
 def read_config(path, step: int | None = None) -> WorldModelConfig:
     """The full config saved with a checkpoint."""
     mgr, step = _open(path, step)
