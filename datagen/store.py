@@ -182,7 +182,9 @@ def value_problems(arrays: Mapping[str, np.ndarray], num_policies: int, num_garm
         bad("action", "outside [-1, 1]", np.isfinite(a) & (np.abs(a) > 1.0))
     if "reward" in arrays:
         r = arrays["reward"]
-        bad("reward", "outside [-0.5, 0.5]", np.isfinite(r) & (np.abs(r) > 0.5))
+        # PlaNet-ClothPick's rules give -0.5 or +0.5 except r = NC_t - NC_{t-1} itself, which exceeds 0.5 when one
+        # action raises NC by more than that (NC_t <= 0.98); so the reward lies in [-0.5, 1].
+        bad("reward", "outside [-0.5, 1]", np.isfinite(r) & ((r < -0.5) | (r > 1.0)))
     for name in ("mask", "goal_mask"):
         if name in arrays:
             bad(name, "not in {0, 1}", arrays[name] > 1)
