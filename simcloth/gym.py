@@ -74,6 +74,19 @@ def _build(garment: str | None, num_envs: int, init: str | None, config: EnvConf
     return make_env(garment, num_envs=num_envs, init=init, config=config, **env_kwargs)
 
 
+def _setup(obj, garment, num_envs, init, config, env_kwargs, max_steps, render_mode, render_size, supersample):
+    """Checks and attributes both adapters share."""
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if render_mode is not None and render_mode not in obj.metadata["render_modes"]:
+        raise ValueError(f"render_mode must be None or one of {obj.metadata['render_modes']}, got {render_mode!r}")
+    obj.env = _build(garment, num_envs, init, config, env_kwargs)
+    obj.max_steps = int(max_steps)
+    obj.render_mode = render_mode
+    obj.render_size = int(render_size)
+    obj.render_supersample = int(supersample)
+
+
 def _draw_seed(rng: np.random.Generator) -> int:
     """An episode's JAX seed, drawn from the env's gymnasium generator."""
     return int(rng.integers(0, 2**32, dtype=np.uint64))
@@ -115,15 +128,7 @@ class ClothGymEnv(gymnasium.Env):
     def __init__(self, garment: str | None = None, init: str | None = None, max_steps: int = 20,
                  render_mode: str | None = None, render_size: int = 256, render_supersample: int = 2,
                  config: EnvConfig | None = None, **env_kwargs: Any):
-        if max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        self.env = _build(garment, 1, init, config, env_kwargs)
-        self.max_steps = int(max_steps)
-        self.render_mode = render_mode
-        self.render_size = int(render_size)
-        self.render_supersample = int(render_supersample)
+        _setup(self, garment, 1, init, config, env_kwargs, max_steps, render_mode, render_size, render_supersample)
         self.observation_space = observation_space(self.env.cfg)
         self.action_space = _action_space()
         self.state: State | None = None
@@ -195,16 +200,9 @@ class ClothVectorEnv(VectorEnv):
                  config: EnvConfig | None = None, **env_kwargs: Any):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        if max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.num_envs = int(num_envs)
-        self.env = _build(garment, self.num_envs, init, config, env_kwargs)
-        self.max_steps = int(max_steps)
-        self.render_mode = render_mode
-        self.render_size = int(render_size)
-        self.render_supersample = int(render_supersample)
+        _setup(self, garment, self.num_envs, init, config, env_kwargs, max_steps, render_mode, render_size,
+               render_supersample)
         self.single_observation_space = observation_space(self.env.cfg)
         self.single_action_space = _action_space()
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
