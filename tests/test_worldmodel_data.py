@@ -1,4 +1,4 @@
-"""World-model data layer: dataset -> model alignment, windows across episodes, augmentation."""
+"""World-model data layer: dataset -> model alignment, windows across episodes, augmentation, lazy streaming."""
 
 from __future__ import annotations
 
@@ -113,3 +113,58 @@ def test_host_stream_is_deterministic_per_step():
     finally:
         a.close()
         b.close()
+
+
+LAZY_IMAGE = ImageConfig(size=16, inputs=("rgb", "mask", "goal_rgb"), outputs=("depth",))
+
+
+@pytest.fixture(scope="module")
+def zarr_dataset(tmp_path_factory):
+    """5 episodes of T = 5 in segments of 2 (the last one short), written by datagen's seeded fake producer."""
+    runner = pytest.importorskip("datagen.runner")
+    from clothwm.config import from_dict
+    from datagen.config import DatagenConfig
+
+    try:
+        from tests.test_datagen_store import fake_producer
+    except ImportError:
+        pytest.skip("datagen's fake producer is not importable")
+    cfg = from_dict(DatagenConfig, {"seed": 3, "episodes": 5, "episodes_per_segment": 2, "episode_steps": 4,
+                                    "image_size": 16})
+    path = tmp_path_factory.mktemp("lazy") / "ds"
+    runner.generate(cfg, path, producer=fake_producer, progress=False)
+    return path
+
+
+@pytest.mark.parametrize("subset", [None, [1, 3, 4]])
+def test_lazy_windows_are_bit_identical_to_in_memory(zarr_dataset, subset, monkeypatch):
+    split = "all"
+    if subset is not None:  # a split that skips episodes, spread over all three segments
+        from datagen.store import Dataset
+
+        monkeypatch.setattr(Dataset, "split", lambda self, name: np.array(subset))
+        split = "train"
+    steps = wdata.to_steps(wdata.load_dataset(zarr_dataset, split, LAZY_IMAGE), LAZY_IMAGE)
+    lazy = wdata.LazySteps(zarr_dataset, split, LAZY_IMAGE, cache=2)  # a tiny cache: episodes get evicted
+    n = wdata.num_steps(steps)
+    assert wdata.num_steps(lazy) == n and lazy.nbytes == sum(v.nbytes for v in steps.values())
+    L = 7  # longer than an episode: windows span two or three episodes
+    starts = np.concatenate([np.arange(n - L + 1), [0, n - L, 3, 3]])
+    want, got = wdata.gather_windows(steps, starts, L), wdata.gather_windows(lazy, starts, L)
+    assert list(got) == list(want)
+    for k in want:
+        assert (got[k].dtype, got[k].shape) == (want[k].dtype, want[k].shape), k
+        assert got[k].tobytes() == want[k].tobytes(), k
+    a, b = wdata.HostStream(steps, 3, L, seed=1, start=0), wdata.HostStream(lazy, 3, L, seed=1, start=0)
+    try:
+        for i in range(3):
+            wa, wb = a.get(i), b.get(i)
+            assert all(wa[k].tobytes() == wb[k].tobytes() for k in wa)
+    finally:
+        a.close()
+        b.close()
+
+
+def test_lazy_steps_check_the_image_config(zarr_dataset):
+    with pytest.raises(wdata.DataError, match="'rgb'"):
+        wdata.LazySteps(zarr_dataset, "all", ImageConfig(size=32))

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
 from clothwm.config import ConfigError
 from worldmodel import cli
@@ -207,3 +208,29 @@ def test_rssm_imagine_continues_observe():
 def test_image_config_channels():
     img = ImageConfig(inputs=("rgb", "depth", "mask"), outputs=("mask",))
     assert (img.in_channels, img.out_channels) == (5, 1)
+
+
+@pytest.mark.parametrize("name", ["tssm-tiny", "rssm-tiny"])
+def test_bfloat16_compute_keeps_parameters_and_stays_close(name):
+    """Same parameters (a float32 checkpoint loads either way); bf16 outputs near float32 ones, float32 out."""
+    f32 = build_model(load_config(CONFIGS / f"{name}.yaml").model, 0)
+    b16 = build_model(load_config(CONFIGS / f"{name}.yaml", ["model.compute_dtype=bfloat16"]).model, 0)
+    leaves = lambda m: jax.tree.leaves(nnx.state(m, nnx.Param))  # noqa: E731
+    assert all(a.dtype == jnp.float32 and np.array_equal(a, b) for a, b in zip(leaves(f32), leaves(b16)))
+    images, actions, is_first = _inputs()
+    post32, _, _ = f32.infer(images, actions, is_first)
+    post16, _, _ = b16.infer(images, actions, is_first)
+    rec32, rec16 = f32.decode(post32), b16.decode(post16)
+    assert rec16.dtype == jnp.float32 and post16["deter"].dtype == jnp.float32
+    assert not np.array_equal(rec32, rec16)  # the bf16 path really ran
+    _close(rec32, rec16, tol=0.05)
+    _close(post32["deter"], post16["deter"], tol=0.05)
+
+
+def test_rssm_scan_unroll_gives_the_same_states():
+    base = build_model(load_config(CONFIGS / "rssm-tiny.yaml").model, 0)
+    unrolled = build_model(load_config(CONFIGS / "rssm-tiny.yaml", ["model.rssm.unroll=4"]).model, 0)
+    images, actions, is_first = _inputs(first_at=5)
+    a, _, _ = base.infer(images, actions, is_first)
+    b, _, _ = unrolled.infer(images, actions, is_first)
+    _close(a["deter"], b["deter"], tol=1e-6)

@@ -15,7 +15,7 @@ from worldmodel import checkpoint as ckpt
 from worldmodel import cli
 from worldmodel import data as wdata
 from worldmodel import parallel
-from worldmodel.config import load_config
+from worldmodel.config import ConfigError, load_config
 from worldmodel.synthetic import episodes as synthetic
 from worldmodel.train import TrainingError, init_state, make_step, step_key, train
 
@@ -125,8 +125,8 @@ def test_host_streamed_data_trains(tmp_path):
     assert int(state.step) == 2 and int(state.skipped) == 0
 
 
-def test_train_cli_on_a_datagen_dataset(tmp_path, capsys):
-    store = pytest.importorskip("datagen.store")
+def _datagen_dataset(path, episodes=4):
+    """A small datagen dataset (64 px, T = 5, two episodes per segment) from the seeded fake producer."""
     runner = pytest.importorskip("datagen.runner")
     from clothwm.config import from_dict
     from datagen.config import DatagenConfig
@@ -135,9 +135,46 @@ def test_train_cli_on_a_datagen_dataset(tmp_path, capsys):
         from tests.test_datagen_store import fake_producer
     except ImportError:
         pytest.skip("datagen's fake producer is not importable")
-    dcfg = from_dict(DatagenConfig, {"seed": 3, "episodes": 4, "episodes_per_segment": 2, "episode_steps": 4,
-                                     "image_size": 64})
-    runner.generate(dcfg, tmp_path / "ds", producer=fake_producer, progress=False)
+    dcfg = from_dict(DatagenConfig, {"seed": 3, "episodes": episodes, "episodes_per_segment": 2,
+                                     "episode_steps": 4, "image_size": 64})
+    runner.generate(dcfg, path, producer=fake_producer, progress=False)
+    return path
+
+
+def test_lazy_stream_trains_like_host_memory_and_resumes(tmp_path, monkeypatch):
+    """Windows read lazily from zarr give the parameters of host sampling from memory, across a resume."""
+    path = _datagen_dataset(tmp_path / "ds", episodes=5)
+    image = _cfg("rssm-tiny").model.image
+    base = ("train.ckpt_every=2", *OVERFIT)
+    memory = train(_cfg("rssm-tiny", *base, "data.in_memory=never", "data.stream=memory"),
+                   wdata.LazySteps(path, "train", image), tmp_path / "memory", steps=4, progress=False)
+
+    def whole_split(*args, **kwargs):
+        raise AssertionError("the lazy path loaded the whole split")
+
+    monkeypatch.setattr(wdata, "load_dataset", whole_split)
+    monkeypatch.setattr(wdata.LazySteps, "load", whole_split)
+    # 'auto' streams lazily when the split exceeds host_fraction of host memory; the resume may change data.stream
+    train(_cfg("rssm-tiny", *base, "data.host_fraction=1.0e-12"), wdata.LazySteps(path, "train", image),
+          tmp_path / "lazy", steps=2, progress=False)
+    lazy = train(_cfg("rssm-tiny", *base, "data.stream=lazy"), wdata.LazySteps(path, "train", image),
+                 tmp_path / "lazy", steps=4, progress=False)
+    assert _leaves_equal(jax.device_get(memory.params), jax.device_get(lazy.params))
+    assert _leaves_equal(jax.device_get(memory.opt_state), jax.device_get(lazy.opt_state))
+
+
+def test_bad_stream_config_names_the_key():
+    with pytest.raises(ConfigError, match=r"^data\.stream: 'disk' is not one of"):
+        _cfg("rssm-tiny", "data.stream=disk")
+    with pytest.raises(ConfigError, match=r"^data\.stream: 'lazy' cannot be combined with in_memory: always"):
+        _cfg("rssm-tiny", "data.stream=lazy", "data.in_memory=always")
+    with pytest.raises(ConfigError, match=r"^data\.host_fraction"):
+        _cfg("rssm-tiny", "data.host_fraction=0")
+
+
+def test_train_cli_on_a_datagen_dataset(tmp_path, capsys):
+    store = pytest.importorskip("datagen.store")
+    _datagen_dataset(tmp_path / "ds")
     ds = store.open_dataset(tmp_path / "ds")
     assert ds.num_episodes == 4
     code = cli.main(["train", "--config", str(CONFIGS / "rssm-tiny.yaml"), "--data", str(tmp_path / "ds"),

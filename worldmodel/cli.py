@@ -24,11 +24,11 @@ def _train(args):
 
     parallel.init_distributed(args.coordinator, args.num_processes, args.process_id)
     from worldmodel.config import load_config
-    from worldmodel.data import load_dataset
+    from worldmodel.data import LazySteps
     from worldmodel.train import train
 
     cfg = load_config(args.config, args.set)
-    episodes = load_dataset(args.data, cfg.data.split, cfg.model.image)
+    episodes = LazySteps(args.data, cfg.data.split, cfg.model.image)  # train() loads it whole if data.stream says so
     train(cfg, episodes, args.out, steps=args.steps, progress=not args.quiet)
 
 

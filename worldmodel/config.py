@@ -106,9 +106,10 @@ class RSSMConfig:
     stoch: int = 30  # Gaussian latent (stochastic) state size
     hidden: int = 200  # width of the state-action embedding and of the prior / posterior hidden layers
     min_std: float = 0.1  # added to the softplus std of the prior and the posterior
+    unroll: int = 1  # time steps per iteration of the compiled scan over a sequence (speed only, same results)
 
     def __post_init__(self):
-        for k in ("deter", "stoch", "hidden"):
+        for k in ("deter", "stoch", "hidden", "unroll"):
             check(getattr(self, k) > 0, k, "must be positive")
         check(self.min_std >= 0, "min_std", "must be >= 0")
 
@@ -174,6 +175,9 @@ class ModelConfig:
     reward: RewardConfig | None = None  # reward MLP; null: the defaults of kind
     rssm: RSSMConfig = RSSMConfig()  # transition sizes used when kind is rssm
     tssm: TSSMConfig = TSSMConfig()  # transition sizes used when kind is tssm
+    # Arithmetic of the convolutions and transformer layers; parameters, LayerNorm, distributions and losses stay
+    # float32, so checkpoints are the same either way. bfloat16 halves the memory traffic of the image stacks.
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
 
     def __post_init__(self):
         for key, value in _DEFAULTS[self.kind].items():
@@ -252,12 +256,17 @@ class DataConfig:
     in_memory: Literal["auto", "always", "never"] = "auto"  # device-resident dataset vs host streaming
     device_fraction: float = 0.5  # 'auto' keeps the dataset on device when it needs less than this share
     prefetch: int = 2  # batches prepared ahead by the host thread when the dataset is streamed from host
+    stream: Literal["auto", "memory", "lazy"] = "auto"  # split loaded into host memory, or read from zarr per window
+    host_fraction: float = 0.5  # 'auto' loads the split when it needs less than this share of host memory
 
     def __post_init__(self):
         check(self.batch >= 1, "batch", "must be >= 1")
         check(self.seq_len >= 2, "seq_len", "must be >= 2")
         check(0 < self.device_fraction <= 1, "device_fraction", "must be in (0, 1]")
         check(self.prefetch >= 1, "prefetch", "must be >= 1")
+        check(self.stream != "lazy" or self.in_memory != "always", "stream",
+              "'lazy' cannot be combined with in_memory: always (a device-resident dataset is loaded first)")
+        check(0 < self.host_fraction <= 1, "host_fraction", "must be in (0, 1]")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,10 +14,14 @@ zeros (and ``is_first = True``) at the episode's first observation:
 Episodes are concatenated (in split order) into one stream of steps; a window of ``seq_len`` steps starts at any
 step, so it may run on into the following episodes (PlaNet-ClothPick / the dissertation concatenate episodes the
 same way); ``is_first`` marks where each new episode begins inside it.
+
+The stream exists in two forms with identical windows: a dict of NumPy arrays (:func:`to_steps`, the whole split in
+memory) and :class:`LazySteps` (episodes read from the zarr store only when a window touches them).
 """
 
 from __future__ import annotations
 
+import collections
 import queue
 import threading
 
@@ -72,6 +76,8 @@ def to_steps(episodes: dict[str, np.ndarray], image: ImageConfig) -> dict[str, n
 
 
 def num_steps(steps) -> int:
+    if isinstance(steps, LazySteps):
+        return steps.num_steps
     return int(steps["is_first"].shape[0])
 
 
@@ -82,7 +88,9 @@ def window_starts(key, n_steps: int, batch: int, seq_len: int):
 
 
 def gather_windows(steps, starts, seq_len: int):
-    """Windows (B, L, ...) of the step stream beginning at ``starts`` (works on NumPy and JAX arrays)."""
+    """Windows (B, L, ...) of the step stream beginning at ``starts`` (NumPy or JAX arrays, or :class:`LazySteps`)."""
+    if isinstance(steps, LazySteps):
+        return steps.gather(starts, seq_len)
     xp = jnp if isinstance(starts, jax.Array) else np
     idx = starts[:, None] + xp.arange(seq_len)[None, :]
     return {k: v[idx] for k, v in steps.items()}
@@ -166,8 +174,8 @@ def augment(batch, key):
 class HostStream:
     """Windows sampled on the host from a step stream too large for the device, with a prefetch thread.
 
-    ``steps`` is a dict of NumPy-like arrays (NumPy, or lazily read arrays); windows for step ``i`` depend only
-    on (seed, i), so a restarted run sees the same data.
+    ``steps`` is a dict of NumPy arrays or a :class:`LazySteps`; windows for step ``i`` depend only on (seed, i),
+    so a restarted run sees the same data whichever form the stream takes.
     """
 
     def __init__(self, steps, batch: int, seq_len: int, seed: int, start: int, prefetch: int = 2):
@@ -214,12 +222,87 @@ class HostStream:
         self._thread.join(timeout=5)
 
 
-def load_dataset(path, split: str, image: ImageConfig) -> dict[str, np.ndarray]:
-    """Episodes of one split (``train``, ``val``, ``eval``, or ``all``) of a datagen dataset, as NumPy arrays."""
+def _open_split(path, split: str):
+    """(dataset, positions of the split's episodes in it, in split order)."""
     from datagen.store import open_dataset  # the one package of ours that worldmodel may use
 
     ds = open_dataset(path)
     idx = np.arange(ds.num_episodes) if split == "all" else np.asarray(ds.split(split))
     if idx.size == 0:
         raise DataError(f"{path}: split {split!r} has no episodes")
+    return ds, idx
+
+
+def load_dataset(path, split: str, image: ImageConfig) -> dict[str, np.ndarray]:
+    """Episodes of one split (``train``, ``val``, ``eval``, or ``all``) of a datagen dataset, as NumPy arrays."""
+    ds, idx = _open_split(path, split)
     return ds.load(fields=required_fields(image), episodes=idx)
+
+
+class LazySteps:
+    """The step stream of a dataset split, read from the zarr store one episode (= one chunk) at a time.
+
+    For splits larger than host memory: opening reads only the manifest and the episode seeds (to find the
+    split), and :meth:`gather` decodes just the episodes its windows touch, through :func:`to_steps` on each
+    episode, so windows equal ``gather_windows(to_steps(load_dataset(...)), starts, L)`` bit for bit. The last
+    ``cache`` decoded episodes are kept so that episodes recurring in nearby batches are not decoded again; the
+    cache is guarded by a lock because the prefetch thread reads through it.
+    """
+
+    def __init__(self, path, split: str, image: ImageConfig, cache: int = 64):
+        self.path, self.split, self.image = path, split, image
+        self.ds, self.idx = _open_split(path, split)
+        self.fields = required_fields(image)
+        missing = [f for f in self.fields if f not in self.ds.fields]
+        if missing:
+            have = ", ".join(sorted(self.ds.fields))
+            raise DataError(f"{path}: the dataset lacks field {missing[0]!r} (have: {have})")
+        self.T = int(self.ds.fields["reward"]["shape"][0]) + 1  # observations per episode
+        self.num_steps = len(self.idx) * self.T
+        self._cache: collections.OrderedDict[int, dict] = collections.OrderedDict()
+        self._size = cache
+        self._lock = threading.Lock()
+        self._episode(0)  # fail now, not in the prefetch thread, if shapes do not fit ``image``
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the whole stream in memory (what ``to_steps`` would allocate), from the schema alone."""
+        pixels = self.image.size ** 2
+        per_step = sum(pixels * FIELDS[n][0] * np.dtype(self.ds.fields[n]["dtype"]).itemsize
+                       for n in self.fields if n in FIELDS)
+        per_step += ACTION_DIM * 4 + 4 + 1  # actions, rewards (float32), is_first (bool)
+        return self.num_steps * per_step
+
+    def load(self) -> dict[str, np.ndarray]:
+        """The whole split as episode arrays (E, T, ...), as :func:`load_dataset` returns it."""
+        return self.ds.load(fields=self.fields, episodes=self.idx)
+
+    def _episode(self, e: int) -> dict[str, np.ndarray]:
+        """Step arrays (T, ...) of the split's ``e``-th episode."""
+        with self._lock:
+            if e in self._cache:
+                self._cache.move_to_end(e)
+                return self._cache[e]
+        pos = int(self.idx[e])
+        steps = to_steps({f: self.ds.read(f, pos)[None] for f in self.fields}, self.image)
+        with self._lock:
+            self._cache[e] = steps
+            while len(self._cache) > self._size:
+                self._cache.popitem(last=False)
+        return steps
+
+    def gather(self, starts, seq_len: int) -> dict[str, np.ndarray]:
+        """Windows (B, L, ...) beginning at stream positions ``starts``; see :func:`gather_windows`."""
+        pos = np.asarray(starts)[:, None] + np.arange(seq_len)[None, :]
+        if pos.size and (pos.min() < 0 or pos.max() >= self.num_steps):
+            raise IndexError(f"windows run outside the {self.num_steps}-step stream")
+        ep, t = np.divmod(pos, self.T)
+        out: dict[str, np.ndarray] = {}
+        for e in np.unique(ep):
+            steps = self._episode(int(e))
+            sel = ep == e
+            for k, v in steps.items():
+                if k not in out:
+                    out[k] = np.empty(pos.shape + v.shape[1:], v.dtype)
+                out[k][sel] = v[t[sel]]
+        return out

@@ -46,12 +46,12 @@ class MLP(nnx.Module):
 
 
 class ConvEncoder(nnx.Module):
-    """(..., H, W, C) images -> (..., embed) flattened conv features."""
+    """(..., H, W, C) images -> (..., embed) flattened float32 conv features, computed in ``dtype``."""
 
-    def __init__(self, in_channels: int, cfg: EncoderConfig, *, rngs: nnx.Rngs):
+    def __init__(self, in_channels: int, cfg: EncoderConfig, *, dtype=jnp.float32, rngs: nnx.Rngs):
         chans = (in_channels,) + tuple(cfg.channels)
         self.convs = nnx.List([
-            nnx.Conv(a, b, (k, k), strides=(cfg.stride, cfg.stride), padding="VALID", rngs=rngs)
+            nnx.Conv(a, b, (k, k), strides=(cfg.stride, cfg.stride), padding="VALID", dtype=dtype, rngs=rngs)
             for a, b, k in zip(chans[:-1], chans[1:], cfg.kernels)
         ])
         self.act = cfg.act
@@ -60,19 +60,22 @@ class ConvEncoder(nnx.Module):
         def run(x):
             for conv in self.convs:
                 x = ACTS[self.act](conv(x))
-            return x.reshape(x.shape[0], -1)
+            return x.reshape(x.shape[0], -1).astype(jnp.float32)
 
         return _flat_apply(run, images, 3)
 
 
 class ConvDecoder(nnx.Module):
-    """(..., features) -> (..., H, W, C) image means: dense to a 1x1 map, then transposed convs."""
+    """(..., features) -> (..., H, W, C) float32 image means: dense to a 1x1 map, then transposed convs, computed
+    in ``dtype``."""
 
-    def __init__(self, in_dim: int, out_channels: int, cfg: DecoderConfig, *, rngs: nnx.Rngs):
-        self.dense = nnx.Linear(in_dim, cfg.embed, rngs=rngs)
+    def __init__(self, in_dim: int, out_channels: int, cfg: DecoderConfig, *, dtype=jnp.float32,
+                 rngs: nnx.Rngs):
+        self.dense = nnx.Linear(in_dim, cfg.embed, dtype=dtype, rngs=rngs)
         chans = (cfg.embed,) + tuple(cfg.channels) + (out_channels,)
         self.deconvs = nnx.List([
-            nnx.ConvTranspose(a, b, (k, k), strides=(cfg.stride, cfg.stride), padding="VALID", rngs=rngs)
+            nnx.ConvTranspose(a, b, (k, k), strides=(cfg.stride, cfg.stride), padding="VALID", dtype=dtype,
+                              rngs=rngs)
             for a, b, k in zip(chans[:-1], chans[1:], cfg.kernels)
         ])
         self.act = cfg.act
@@ -85,7 +88,7 @@ class ConvDecoder(nnx.Module):
                 x = deconv(x)
                 if i < len(self.deconvs) - 1:
                     x = ACTS[self.act](x)
-            return x
+            return x.astype(jnp.float32)
 
         return _flat_apply(run, features, 1)
 

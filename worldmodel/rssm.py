@@ -23,14 +23,15 @@ class RSSM(WorldModel):
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
         r = cfg.rssm
         self.cfg = cfg
-        self.encoder = ConvEncoder(cfg.image.in_channels, cfg.encoder, rngs=rngs)
+        dtype = jnp.dtype(cfg.compute_dtype)
+        self.encoder = ConvEncoder(cfg.image.in_channels, cfg.encoder, dtype=dtype, rngs=rngs)
         self.embed_state_action = nnx.Linear(r.stoch + ACTION_DIM, r.hidden, rngs=rngs)
         self.gru = GRUCell(r.hidden, r.deter, rngs=rngs)
         self.prior_hidden = nnx.Linear(r.deter, r.hidden, rngs=rngs)
         self.prior_out = nnx.Linear(r.hidden, 2 * r.stoch, rngs=rngs)
         self.post_hidden = nnx.Linear(r.deter + cfg.embed_dim, r.hidden, rngs=rngs)
         self.post_out = nnx.Linear(r.hidden, 2 * r.stoch, rngs=rngs)
-        self.decoder = ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, rngs=rngs)
+        self.decoder = ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, dtype=dtype, rngs=rngs)
         rw = cfg.reward
         self.reward_head = MLP([cfg.feature_dim] + [rw.units] * rw.layers + [1], rw.act, rngs=rngs)
 
@@ -82,7 +83,7 @@ class RSSM(WorldModel):
             return (h, z), (h, z, post, prior)
 
         xs = (jnp.swapaxes(actions, 0, 1), first.T, jnp.swapaxes(embed_part, 0, 1), self._noise(key, B, T))
-        (h, z), (hs, zs, post, prior) = jax.lax.scan(step, (h0, z0), xs)
+        (h, z), (hs, zs, post, prior) = jax.lax.scan(step, (h0, z0), xs, unroll=r.unroll)
         sw = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731
         hs, zs, post, prior = sw(hs), sw(zs), jax.tree.map(sw, post), jax.tree.map(sw, prior)
         post_states = {"deter": hs, "stoch": zs, **post}

@@ -2,7 +2,8 @@
 
 The step is a pure function ``(TrainState, data, key) -> (TrainState, metrics)``: the model is rebuilt from its
 graph definition and parameters inside (``nnx.merge``), so nothing outside the arguments changes. When the
-dataset fits in device memory, windows are sampled inside the step; otherwise a host thread samples them.
+dataset fits in device memory, windows are sampled inside the step; otherwise a host thread samples them, from the
+split in host memory or, when it does not fit there either, read lazily from the zarr store (``data.stream``).
 
 Randomness: the key of update i is ``fold_in(key(seed), i)`` and host-sampled windows depend only on (seed, i),
 so a run restarted from its last checkpoint finishes with the same parameters as one never interrupted (CPU).
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -145,12 +147,39 @@ def _fits_on_device(steps, fraction: float) -> bool:
     return sum(np.asarray(v).nbytes for v in steps.values()) < fraction * limit
 
 
+def host_memory_bytes() -> int:
+    """Physical memory, or the cgroup limit when lower (containers and batch schedulers enforce that one)."""
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    for limit in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            value = Path(limit).read_text().strip()
+        except OSError:
+            continue
+        if value.isdigit():
+            total = min(total, int(value))
+    return total
+
+
+def _load_into_memory(d, nbytes: int) -> bool:
+    """Whether a lazily opened split is loaded whole (``data.stream``; 'auto' asks whether it fits the host)."""
+    if d.stream == "auto":
+        return d.in_memory == "always" or nbytes < d.host_fraction * host_memory_bytes()
+    return d.stream == "memory"
+
+
+# Data keys that change how the windows are read, never which windows a run sees: a resumed run may change them.
+_READ_ONLY_KEYS = ("prefetch", "stream", "host_fraction")
+
+
 def _check_resume(run: Path, cfg: WorldModelConfig):
     saved = run / "config.yaml"
     if not saved.exists():
         return
     old = yaml.safe_load(saved.read_text())
     new = to_dict(cfg)
+    for tree in (old, new):
+        if isinstance(tree.get("data"), dict):
+            tree["data"] = {k: v for k, v in tree["data"].items() if k not in _READ_ONLY_KEYS}
     for section in ("model", "loss", "optim", "data"):
         if old.get(section) != new[section]:
             raise TrainingError(f"{run}: existing run was trained with a different '{section}' config; "
@@ -160,7 +189,11 @@ def _check_resume(run: Path, cfg: WorldModelConfig):
 
 
 class MetricsLog:
-    """metrics.jsonl (one object per logged step), optionally mirrored to TensorBoard."""
+    """metrics.jsonl (one object per logged step), optionally mirrored to TensorBoard.
+
+    Each line also has ``updates_per_s`` over the interval since the previous line (the first interval of a
+    process includes compilation).
+    """
 
     def __init__(self, run: Path, resume_step: int, tensorboard: bool):
         self.path = run / "metrics.jsonl"
@@ -168,6 +201,7 @@ class MetricsLog:
             keep = [ln for ln in self.path.read_text().splitlines()
                     if ln.strip() and json.loads(ln)["step"] <= resume_step]
             self.path.write_text("".join(ln + "\n" for ln in keep))
+        self.last = (resume_step, time.perf_counter())
         self.tb = None
         if tensorboard:
             try:
@@ -177,7 +211,10 @@ class MetricsLog:
             self.tb = SummaryWriter(str(run / "tb"))
 
     def write(self, step: int, metrics: dict):
-        rec = {"step": step, **{k: float(v) for k, v in metrics.items()}}
+        now = time.perf_counter()
+        rate = (step - self.last[0]) / max(now - self.last[1], 1e-9)
+        self.last = (step, now)
+        rec = {"step": step, **{k: float(v) for k, v in metrics.items()}, "updates_per_s": rate}
         with self.path.open("a") as f:
             f.write(json.dumps(rec) + "\n")
         if self.tb is not None:
@@ -190,9 +227,12 @@ class MetricsLog:
             self.tb.close()
 
 
-def train(cfg: WorldModelConfig, episodes: dict, out, steps: int | None = None, progress: bool = True):
-    """Train on ``episodes`` (dict of arrays (E, T, ...)) into run directory ``out``; resumes if it has
-    checkpoints. Returns the final TrainState."""
+def train(cfg: WorldModelConfig, episodes, out, steps: int | None = None, progress: bool = True):
+    """Train on ``episodes`` into run directory ``out``; resumes if it has checkpoints. Returns the final TrainState.
+
+    ``episodes`` is a dict of arrays (E, T, ...) or a :class:`worldmodel.data.LazySteps`, which is loaded whole
+    or read per window as ``data.stream`` says.
+    """
     from tqdm import tqdm
 
     total = cfg.train.steps if steps is None else steps
@@ -213,9 +253,17 @@ def train(cfg: WorldModelConfig, episodes: dict, out, steps: int | None = None, 
     (run / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
     state = parallel.replicate(state, mesh)
     update, sampled = make_step(graphdef, tx, cfg, mesh)
-    stream_steps = wdata.to_steps(episodes, cfg.model.image)
-    on_device = cfg.data.in_memory == "always" or (
-        cfg.data.in_memory == "auto" and _fits_on_device(stream_steps, cfg.data.device_fraction))
+    if isinstance(episodes, wdata.LazySteps):
+        if episodes.image != cfg.model.image:
+            raise wdata.DataError("the lazy step stream was opened for another model.image config")
+        if _load_into_memory(cfg.data, episodes.nbytes):
+            episodes = episodes.load()
+    if isinstance(episodes, wdata.LazySteps):
+        stream_steps, on_device = episodes, False
+    else:
+        stream_steps = wdata.to_steps(episodes, cfg.model.image)
+        on_device = cfg.data.in_memory == "always" or (
+            cfg.data.in_memory == "auto" and _fits_on_device(stream_steps, cfg.data.device_fraction))
     stream = None
     if on_device:
         dev_steps = parallel.replicate_host(stream_steps, mesh)

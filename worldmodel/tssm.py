@@ -34,30 +34,35 @@ def sinusoid(pos, dim: int):
 
 
 class Block(nnx.Module):
-    """Pre-LN layer: x + Attn(LN(x)); x + FFN(LN(x)). Projections q, k, v, out have no bias."""
+    """Pre-LN layer: x + Attn(LN(x)); x + FFN(LN(x)). Projections q, k, v, out have no bias.
 
-    def __init__(self, cfg: TSSMConfig, *, rngs: nnx.Rngs):
+    The residual stream, LayerNorms and attention scores are float32; the projections compute in ``dtype``.
+    """
+
+    def __init__(self, cfg: TSSMConfig, *, dtype=jnp.float32, rngs: nnx.Rngs):
         d, w = cfg.d_model, cfg.heads * cfg.head_dim
         self.cfg = cfg
         self.ln_attn = nnx.LayerNorm(d, rngs=rngs)
-        self.q = nnx.Linear(d, w, use_bias=False, rngs=rngs)
-        self.k = nnx.Linear(d, w, use_bias=False, rngs=rngs)
-        self.v = nnx.Linear(d, w, use_bias=False, rngs=rngs)
-        self.out = nnx.Linear(w, d, use_bias=False, rngs=rngs)
+        self.q = nnx.Linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
+        self.k = nnx.Linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
+        self.v = nnx.Linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
+        self.out = nnx.Linear(w, d, use_bias=False, dtype=dtype, rngs=rngs)
         self.ln_ffn = nnx.LayerNorm(d, rngs=rngs)
-        self.ffn_in = nnx.Linear(d, cfg.ffn, rngs=rngs)
-        self.ffn_out = nnx.Linear(cfg.ffn, d, rngs=rngs)
+        self.ffn_in = nnx.Linear(d, cfg.ffn, dtype=dtype, rngs=rngs)
+        self.ffn_out = nnx.Linear(cfg.ffn, d, dtype=dtype, rngs=rngs)
 
     def qkv(self, x):
         xn = self.ln_attn(x)
         shape = x.shape[:-1] + (self.cfg.heads, self.cfg.head_dim)
-        return self.q(xn).reshape(shape), self.k(xn).reshape(shape), self.v(xn).reshape(shape)
+        proj = lambda lin: lin(xn).astype(jnp.float32).reshape(shape)  # noqa: E731
+        return proj(self.q), proj(self.k), proj(self.v)
 
     def finish(self, x, attn, keys):
         """Residual updates after attention values ``attn`` (..., heads, head_dim) were computed."""
         k1, k2 = (None, None) if keys is None else keys
-        x = x + dropout(self.out(attn.reshape(attn.shape[:-2] + (-1,))), self.cfg.dropout, k1)
-        y = self.ffn_out(jax.nn.relu(self.ffn_in(self.ln_ffn(x))))
+        y = self.out(attn.reshape(attn.shape[:-2] + (-1,))).astype(jnp.float32)
+        x = x + dropout(y, self.cfg.dropout, k1)
+        y = self.ffn_out(jax.nn.relu(self.ffn_in(self.ln_ffn(x)))).astype(jnp.float32)
         return x + dropout(y, self.cfg.dropout, k2)
 
 
@@ -67,13 +72,14 @@ class TSSM(WorldModel):
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
         t = cfg.tssm
         self.cfg = cfg
-        self.encoder = ConvEncoder(cfg.image.in_channels, cfg.encoder, rngs=rngs)
+        dtype = jnp.dtype(cfg.compute_dtype)
+        self.encoder = ConvEncoder(cfg.image.in_channels, cfg.encoder, dtype=dtype, rngs=rngs)
         stat_dim = 2 * t.stoch_size if t.stoch == "gaussian" else t.stoch_flat
         self.post_net = MLP([cfg.embed_dim, t.hidden, stat_dim], "elu", rngs=rngs)
         self.token_net = nnx.Linear(t.stoch_flat + ACTION_DIM, t.d_model, rngs=rngs)
-        self.blocks = nnx.List([Block(t, rngs=rngs) for _ in range(t.layers)])
+        self.blocks = nnx.List([Block(t, dtype=dtype, rngs=rngs) for _ in range(t.layers)])
         self.prior_net = MLP([t.d_model, t.hidden, stat_dim], "elu", rngs=rngs)
-        self.decoder = ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, rngs=rngs)
+        self.decoder = ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, dtype=dtype, rngs=rngs)
         rw = cfg.reward
         self.reward_head = MLP([cfg.feature_dim] + [rw.units] * rw.layers + [1], rw.act, rngs=rngs)
 
