@@ -40,8 +40,8 @@ def _device():
     return f"{d.platform}:{getattr(d, 'device_kind', '?')}"
 
 
-def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int) -> dict:
-    cfg = load_config(CONFIGS / f"{name}.yaml")
+def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int, overrides=()) -> dict:
+    cfg = load_config(CONFIGS / f"{name}.yaml", list(overrides))
     planner = WorldModelPlanner(build_model(cfg.model), cfg, cem, window=21)
     eps = episodes(n=envs, T=observed, size=64, seed=0)
     hist = History(21)
@@ -63,7 +63,8 @@ def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int
     return {"bench": "plan", "model": name, "envs": envs, "population": cem.population,
             "iterations": cem.iterations, "horizon": cem.horizon, "observed_steps": observed,
             "compile_s": round(compile_s, 2), "step_ms_median": round(step_ms, 2),
-            "ms_per_action": round(step_ms / envs, 2), "repeats": repeats, "device": _device()}
+            "ms_per_action": round(step_ms / envs, 2), "repeats": repeats, "device": _device(),
+            "compute_dtype": cfg.model.compute_dtype}
 
 
 def bench_live(agent_names, episodes_n: int, steps: int, cem: CEMConfig, resolution: int) -> list[dict]:
@@ -105,6 +106,8 @@ def main():
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--resolution", type=int, default=64, help="towel particles per side (live)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="world-model config override, e.g. model.compute_dtype=bfloat16")
     args = p.parse_args()
     cem = CEMConfig(population=args.population, iterations=args.iterations, horizon=args.horizon)
     if args.live:
@@ -113,7 +116,7 @@ def main():
         return
     for name in args.models:
         for envs in args.envs:
-            print(json.dumps(bench_plan(name, envs, cem, args.observed, args.repeats)), flush=True)
+            print(json.dumps(bench_plan(name, envs, cem, args.observed, args.repeats, args.set)), flush=True)
 
 
 if __name__ == "__main__":

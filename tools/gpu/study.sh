@@ -6,14 +6,14 @@
 #   bash tools/gpu/study.sh [SECONDS]        # default 540; results packed into $OUT/study.tgz
 #
 # Environment: STUDY (work folder, default /tmp/study), UPDATES (per model, default 3000), EPISODES (training
-# episodes, default 1024), HELDOUT (default 64), DATAGEN / EVAL (configs, default the towel ones), WM (suffix of
-# the worldmodel configs: "" = full size, "-tiny" for a CPU dry run), DTYPE (model.compute_dtype, default
-# bfloat16).
+# episodes, default 1024), SEGMENT (episodes per segment = simulator batch, default 256), HELDOUT (default 64),
+# DATAGEN / EVAL (configs, default the towel ones), WM (suffix of the worldmodel configs: "" = full size, "-tiny"
+# for a CPU dry run), DTYPE (model.compute_dtype, default bfloat16).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 S=${STUDY:-/tmp/study}; UPDATES=${UPDATES:-3000}; EPISODES=${EPISODES:-1024}; HELDOUT=${HELDOUT:-64}
-DATAGEN=${DATAGEN:-configs/datagen/towel.yaml}; EVAL=${EVAL:-configs/eval/towel.yaml}; WM=${WM:-}
-DTYPE=${DTYPE:-bfloat16}; OUT=${OUT:-$S/out}
+SEGMENT=${SEGMENT:-256}; DATAGEN=${DATAGEN:-configs/datagen/towel.yaml}; EVAL=${EVAL:-configs/eval/towel.yaml}
+WM=${WM:-}; DTYPE=${DTYPE:-bfloat16}; OUT=${OUT:-$S/out}
 END=$(( $(date +%s) + ${1:-540} ))
 mkdir -p "$S" "$OUT"
 LOG=$S/study.log
@@ -41,7 +41,7 @@ s = l('$S/$1'); sys.exit(0 if s is not None and s >= $UPDATES else 1)" 2>/dev/nu
 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader >> "$LOG"
 stage datagen python3 -m datagen.cli run --config "$DATAGEN" --out "$S/data" \
-  --episodes "$EPISODES" --set episodes_per_segment=512 --no-progress || { pack; exit 1; }
+  --episodes "$EPISODES" --set episodes_per_segment="$SEGMENT" --no-progress || { pack; exit 1; }
 stage heldout python3 -m datagen.cli run --config "$DATAGEN" --out "$S/data-heldout" \
   --episodes "$HELDOUT" --set seed=1000 --set episodes_per_segment=64 --no-progress || { pack; exit 1; }
 
