@@ -4,16 +4,18 @@ Model: particles joined by stretch/shear and bend distance constraints, solved w
 substeps, one Gauss-Seidel sweep each; Macklin et al. 2019, "Small Steps in Physics Simulation"). Every substep
 predicts positions under gravity, sweeps the constraints colour by colour (no two constraints of a colour share a
 particle: one launch per colour on the GPU, the same order serially in one launch per env on the CPU), applies
-long-range attachments to a grasped particle, resolves particle self-collision (a per-env spatial hash), one-way
+long-range attachments to a grasped particle, resolves particle self-collision (neighbour lists), one-way
 collision with the gripper's finger boxes and table contact with Coulomb friction in one Jacobi pass, then derives
 velocities from the position change. Contact pushes are capped per substep so a deep overlap never launches the
 cloth. No float atomics touch positions, so a batch is bit-identical to its envs stepped alone on the CPU.
 
 All envs share one topology; env e owns particles ``[e*N, (e+1)*N)`` of flat arrays. Per-env parameters (scale,
-inverse mass, compliance, friction) are arrays of length E. Self-collision hashes each particle's cell into its own
-env's table (key = env · T + hash(cell) mod T, T ≥ 2N), radix-sorts the keys and looks up the 27 neighbour cells'
-ranges: envs never share a bucket, so the cost per query does not grow with the batch. (``wp.HashGrid`` wraps cell
-coordinates modulo its dimensions, which made every env of a batch land in the same buckets.)
+inverse mass, compliance, friction) are arrays of length E. Self-collision walks per-particle neighbour (Verlet)
+lists: every partner within h + skin that the rest-pose filter allows, sorted by id. An env's lists are rebuilt
+once one of its particles has moved more than skin/2 since the last build, so no contact within h is missed and
+the result does not depend on the skin. Rebuilds counting-sort the particles into a per-env hash of cells
+(key = env · T + bucket): envs never share a bucket, so the cost does not grow with the batch. (``wp.HashGrid``
+wraps cell coordinates modulo its dimensions, which made every env of a batch land in the same buckets.)
 
 One call of :meth:`ClothSolver.simulate` runs one primitive: control steps follow a precomputed gripper trajectory
 (finger poses interpolated linearly across substeps), particles in the jaw are attached when it closes and
@@ -48,6 +50,8 @@ class ClothConfig:
     self_friction: float = 0.6  # Coulomb-like coefficient between touching cloth particles
     self_collision: bool = True
     self_collision_every: int = 1  # resolve cloth-cloth contacts every N-th substep (N > 1 trades accuracy for speed)
+    self_collision_skin: float = 0.75  # neighbour-list margin in contact distances; lists rebuilt after a skin/2 move
+    self_collision_neighbors: int = 64  # neighbour-list capacity per particle (overflow is counted: skin_stats)
     separation_speed: float = 1.0  # m/s: cap on how fast contacts (cloth-cloth, fingers) push particles out
     mass_per_area: float = 3.125  # kg/m^2 -> a 0.4 m towel weighs 0.5 kg as in the benchmark
     settle_speed: float = 0.03  # m/s: at rest below this for settle_steps control steps (0.6 mm per control step)
@@ -69,14 +73,22 @@ class ClothConfig:
         check(self.max_speed > 0, "max_speed", "must be > 0")
         check(self.separation_speed > 0, "separation_speed", "must be > 0")
         check(self.self_collision_every >= 1, "self_collision_every", "must be >= 1")
+        check(self.self_collision_skin > 0, "self_collision_skin", "must be > 0")
+        check(self.self_collision_neighbors >= 1, "self_collision_neighbors", "must be >= 1")
+
+
+ROW = wp.constant(16)  # hash buckets per row of cells along x: a row's neighbouring cells are neighbouring buckets
 
 
 @wp.func
-def _cell_key(e: int, cx: int, cy: int, cz: int, table: int):
-    """Bucket of cell (cx, cy, cz) in env e's table of ``table`` (a power of two) buckets."""
-    h = (wp.uint32(cx) * wp.uint32(73856093)) ^ (wp.uint32(cy) * wp.uint32(19349663)) ^ (
-        wp.uint32(cz) * wp.uint32(83492791))
-    return e * table + wp.int32(h & wp.uint32(table - 1))
+def _row_base(e: int, cy: int, cz: int, table: int):
+    """First bucket of the cell row (*, cy, cz) in env e's table of ``table`` (a power of two) buckets.
+
+    Cell (cx, cy, cz) goes to bucket base + cx mod ROW, so the three x-neighbours of a cell are (up to a wrap at
+    the row's end) three consecutive buckets -- one contiguous range of the counting-sorted ids.
+    """
+    h = (wp.uint32(cy) * wp.uint32(19349663)) ^ (wp.uint32(cz) * wp.uint32(83492791))
+    return e * table + wp.int32(h & wp.uint32(table // ROW - 1)) * ROW
 
 
 @wp.func
@@ -125,31 +137,180 @@ def _predict(
         p[i] = x[i] + vel * dt
 
 
+@wp.func
+def _may_touch(rest_pos: wp.array(dtype=wp.vec3), li: int, lj: int, s_e: float, h: float, layer_dz: float):
+    """Static pair filter: particles this close in the rest pose are mesh neighbours, not contacts -- unless they
+    lie on different layers of a garment (front vs back), which must never pass through each other."""
+    dr = rest_pos[li] - rest_pos[lj]
+    far = wp.sqrt(dr[0] * dr[0] + dr[1] * dr[1]) * s_e > 1.5 * h
+    return far or wp.abs(dr[2]) > layer_dz
+
+
 @wp.kernel
-def _hash_keys(p: wp.array(dtype=wp.vec3), n: int, inv_cell: float, table: int, keys: wp.array(dtype=wp.int32),
-               vals: wp.array(dtype=wp.int32)):
+def _skin_check(
+    p: wp.array(dtype=wp.vec3),
+    x_build: wp.array(dtype=wp.vec3),
+    frozen: wp.array(dtype=wp.int32),
+    scale: wp.array(dtype=float),
+    n: int,
+    half_skin: float,
+    parity: int,
+    stale: wp.array2d(dtype=wp.int32),
+):
+    """Flag env e for a neighbour-list rebuild once any particle moved more than half the skin since the last
+    build: a pair farther apart than h + skin at the build is then still at least h apart (no contact).
+
+    ``stale`` has two rows used on alternate checks: this check sets row ``parity`` and clears the other one for
+    the next check, so no separate clearing launch (and no host sync) is needed.
+    """
     i = wp.tid()
-    c = _cell_of(p[i], inv_cell)
-    keys[i] = _cell_key(i // n, c[0], c[1], c[2], table)
-    vals[i] = i
+    e = i // n
+    if i - e * n == 0:
+        stale[1 - parity, e] = 0
+    if frozen[e] != 0:
+        return
+    if wp.length(p[i] - x_build[i]) > half_skin * scale[e]:
+        stale[parity, e] = 1
 
 
 @wp.kernel
-def _hash_clear(start: wp.array(dtype=wp.int32), end: wp.array(dtype=wp.int32)):
+def _grid_clear(stale: wp.array2d(dtype=wp.int32), parity: int, table: int, count: wp.array(dtype=wp.int32)):
     b = wp.tid()
-    start[b] = 0
-    end[b] = 0
+    if stale[parity, b // table] != 0:
+        count[b] = 0
 
 
 @wp.kernel
-def _hash_ranges(keys: wp.array(dtype=wp.int32), m: int, start: wp.array(dtype=wp.int32),
-                 end: wp.array(dtype=wp.int32)):
-    s = wp.tid()
-    k = keys[s]
-    if s == 0 or keys[s - 1] != k:
-        start[k] = s
-    if s == m - 1 or keys[s + 1] != k:
-        end[k] = s + 1
+def _grid_count(
+    p: wp.array(dtype=wp.vec3),
+    stale: wp.array2d(dtype=wp.int32),
+    parity: int,
+    scale: wp.array(dtype=float),
+    n: int,
+    inv_cell: float,
+    table: int,
+    cell: wp.array(dtype=wp.vec3i),
+    key: wp.array(dtype=wp.int32),
+    slot: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+):
+    """Counting sort, pass 1: each particle's cell, bucket and place in its bucket (envs that need a rebuild)."""
+    i = wp.tid()
+    e = i // n
+    if stale[parity, e] == 0:
+        return
+    c = _cell_of(p[i], inv_cell / scale[e])
+    cell[i] = c
+    k = _row_base(e, c[1], c[2], table) + (c[0] & (ROW - 1))
+    key[i] = k
+    slot[i] = wp.atomic_add(count, k, 1)
+
+
+@wp.kernel
+def _grid_scatter(
+    stale: wp.array2d(dtype=wp.int32),
+    parity: int,
+    n: int,
+    key: wp.array(dtype=wp.int32),
+    slot: wp.array(dtype=wp.int32),
+    start: wp.array(dtype=wp.int32),
+    items: wp.array(dtype=wp.int32),
+):
+    """Counting sort, pass 2 (after an exclusive scan of the counts): particle ids grouped by bucket. The order
+    inside a bucket follows the atomics and may vary on the GPU; the lists built from it are sorted."""
+    i = wp.tid()
+    if stale[parity, i // n] != 0:
+        items[start[key[i]] + slot[i]] = i
+
+
+@wp.kernel
+def _skin_build(
+    p: wp.array(dtype=wp.vec3),
+    rest_pos: wp.array(dtype=wp.vec3),
+    stale: wp.array2d(dtype=wp.int32),
+    parity: int,
+    scale: wp.array(dtype=float),
+    cell: wp.array(dtype=wp.vec3i),
+    items: wp.array(dtype=wp.int32),
+    start: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+    n: int,
+    table: int,
+    thickness: float,
+    reach: float,
+    layer_dz: float,
+    x_build: wp.array(dtype=wp.vec3),
+    nbr: wp.array2d(dtype=wp.int32),
+    nbr_count: wp.array(dtype=wp.int32),
+    rebuilds: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    peak: wp.array(dtype=wp.int32),
+):
+    """Row i of the neighbour list: every j within ``reach`` (= h + skin) that may touch i, in increasing j.
+
+    Each thread writes only its own row, and a row's content and order depend only on positions, so the list is
+    deterministic on every device. A full row keeps its lowest ids and counts the particle in ``overflow``.
+    """
+    i = wp.tid()
+    e = i // n
+    li = i - e * n
+    if stale[parity, e] == 0:
+        return
+    if li == 0:
+        wp.atomic_add(rebuilds, e, 1)
+    s_e = scale[e]
+    h = thickness * s_e
+    r2 = reach * s_e * reach * s_e
+    cap = nbr.shape[1]
+    pi = p[i]
+    c = cell[i]
+    cnt = int(0)
+    lost = int(0)
+    for row in range(9):
+        cy = c[1] + row % 3 - 1
+        cz = c[2] + row // 3 - 1
+        base = _row_base(e, cy, cz, table)
+        lo = (c[0] - 1) & (ROW - 1)
+        hi = lo + 2  # the row's buckets lo..hi, wrapping past ROW - 1 to 0..hi - ROW
+        for part in range(2):
+            a = lo
+            b = wp.min(hi, ROW - 1)
+            if part == 1:
+                a = 0
+                b = hi - ROW
+            if b < a:
+                continue
+            for s in range(start[base + a], start[base + b] + count[base + b]):
+                j = items[s]
+                cj = cell[j]
+                # skip i itself and particles of other cells that share these buckets (hash collisions): each
+                # candidate is then seen exactly once
+                if j == i or cj[1] != cy or cj[2] != cz or wp.abs(cj[0] - c[0]) > 1:
+                    continue
+                d = pi - p[j]
+                if wp.dot(d, d) >= r2:  # (Warp's `or` does not short-circuit: test the cheap part first)
+                    continue
+                if not _may_touch(rest_pos, li, j - e * n, s_e, h, layer_dz):
+                    continue
+                k = cnt
+                if cnt == cap:
+                    lost = 1
+                    if j > nbr[i, cap - 1]:
+                        continue
+                    k = cap - 1  # drop the largest id for j
+                else:
+                    cnt += 1
+                while k > 0:  # insertion sort: keep the row in increasing j
+                    if nbr[i, k - 1] < j:
+                        break
+                    nbr[i, k] = nbr[i, k - 1]
+                    k -= 1
+                nbr[i, k] = j
+    nbr_count[i] = cnt
+    x_build[i] = pi
+    wp.atomic_max(peak, e, cnt)
+    if lost != 0:
+        wp.atomic_add(overflow, e, 1)
 
 
 @wp.func
@@ -260,7 +421,6 @@ def _tether(
 def _collide(
     x: wp.array(dtype=wp.vec3),
     p: wp.array(dtype=wp.vec3),
-    rest_pos: wp.array(dtype=wp.vec3),
     attached: wp.array(dtype=wp.int32),
     frozen: wp.array(dtype=wp.int32),
     scale: wp.array(dtype=float),
@@ -270,26 +430,26 @@ def _collide(
     tip: wp.array2d(dtype=wp.vec3),
     gap: wp.array2d(dtype=float),
     finger_half: wp.vec3,
-    sorted_ids: wp.array(dtype=wp.int32),
-    bucket_start: wp.array(dtype=wp.int32),
-    bucket_end: wp.array(dtype=wp.int32),
-    inv_cell: float,
-    table: int,
+    nbr: wp.array2d(dtype=wp.int32),
+    nbr_count: wp.array(dtype=wp.int32),
     self_collision: int,
     n: int,
     k: int,
     a: float,
     thickness: float,
     max_push: float,
-    layer_dz: float,
     p_out: wp.array(dtype=wp.vec3),
+    contacts: wp.array(dtype=wp.int32),
 ):
-    """Jacobi pass over contacts: cloth-cloth (hash grid), gripper fingers (one-way), table with friction."""
+    """Jacobi pass over contacts: cloth-cloth (neighbour list), gripper fingers (one-way), table with friction.
+
+    ``contacts[i]`` gets particle i's number of cloth-cloth contacts on substeps that resolve them.
+    """
     i = wp.tid()
     e = i // n
-    li = i - e * n
     if frozen[e] != 0 or attached[i] != 0:
         p_out[i] = p[i]
+        contacts[i] = 0
         return
     pi = p[i]
     s_e = scale[e]
@@ -298,31 +458,23 @@ def _collide(
         push = wp.vec3(0.0)
         ncontact = float(0.0)
         disp_i = p[i] - x[i]
-        c = _cell_of(pi, inv_cell)
-        for nb in range(27):
-            b = _cell_key(e, c[0] + nb % 3 - 1, c[1] + (nb // 3) % 3 - 1, c[2] + nb // 9 - 1, table)
-            for s in range(bucket_start[b], bucket_end[b]):
-                j = sorted_ids[s]
-                if j == i:
-                    continue
-                d = p[i] - p[j]
-                dist = wp.length(d)
-                if dist < h and dist > 1.0e-9:
-                    # pairs this close in the rest pose are neighbours, not contacts -- unless they lie on
-                    # different layers of a garment (front vs back), which must never pass through each other
-                    dr = rest_pos[li] - rest_pos[j - e * n]
-                    far = wp.sqrt(dr[0] * dr[0] + dr[1] * dr[1]) * s_e > 1.5 * h
-                    if far or wp.abs(dr[2]) > layer_dz:
-                        nrm = d / dist
-                        pen = h - dist
-                        push = push + nrm * (0.5 * pen)
-                        # friction: damp the relative tangential motion over this substep
-                        rel = disp_i - (p[j] - x[j])
-                        tang = rel - nrm * wp.dot(rel, nrm)
-                        tl = wp.length(tang)
-                        if tl > 1.0e-12:
-                            push = push - tang * (0.5 * wp.min(1.0, self_mu[e] * pen / tl))
-                        ncontact += 1.0
+        # the list holds every partner that may touch i (static filter applied) within h + skin
+        for slot in range(nbr_count[i]):
+            j = nbr[i, slot]
+            d = p[i] - p[j]
+            dist = wp.length(d)
+            if dist < h and dist > 1.0e-9:
+                nrm = d / dist
+                pen = h - dist
+                push = push + nrm * (0.5 * pen)
+                # friction: damp the relative tangential motion over this substep
+                rel = disp_i - (p[j] - x[j])
+                tang = rel - nrm * wp.dot(rel, nrm)
+                tl = wp.length(tang)
+                if tl > 1.0e-12:
+                    push = push - tang * (0.5 * wp.min(1.0, self_mu[e] * pen / tl))
+                ncontact += 1.0
+        contacts[i] = int(ncontact)
         if ncontact > 0.0:
             # Average over contacts and cap the separation per substep: resolving a deep overlap at once would
             # turn into a velocity of pen / dt and launch the cloth.
@@ -524,13 +676,65 @@ class ClothSolver:
         self.since = wp.zeros(num_envs, dtype=wp.int32, device=dev)
         self.anchor = wp.zeros(num_envs, dtype=wp.int32, device=dev)
         self.geodesic = wp.array(geodesic.astype(np.float16), dtype=wp.float16, device=dev)
-        # self-collision hash: per-env tables of a power of two >= 2N buckets; sort buffers are 2m (radix sort)
-        self.table = 1 << max(4, int(np.ceil(np.log2(2 * self.n))))
-        tb = num_envs * self.table if cfg.self_collision else 1
-        self.hash_keys = wp.zeros(2 * m if cfg.self_collision else 1, dtype=wp.int32, device=dev)
-        self.hash_ids = wp.zeros(2 * m if cfg.self_collision else 1, dtype=wp.int32, device=dev)
-        self.bucket_start = wp.zeros(tb, dtype=wp.int32, device=dev)
-        self.bucket_end = wp.zeros(tb, dtype=wp.int32, device=dev)
+        # Self-collision neighbour (Verlet) lists, built from a per-env hash of cells of size h + skin: a table of
+        # a power of two >= 2N buckets per env, filled by a counting sort. Buffers are 1 long when unused.
+        self.table = 1 << max(6, int(np.ceil(np.log2(4 * self.n))))
+        sc = cfg.self_collision
+        ms, tb = (m, num_envs * self.table) if sc else (1, 1)
+        self.skin = cfg.self_collision_skin * self.thickness
+        self.grid_cell = wp.zeros(ms, dtype=wp.vec3i, device=dev)
+        self.grid_key = wp.zeros(ms, dtype=wp.int32, device=dev)
+        self.grid_slot = wp.zeros(ms, dtype=wp.int32, device=dev)
+        self.grid_items = wp.zeros(ms, dtype=wp.int32, device=dev)
+        self.grid_count = wp.zeros(tb, dtype=wp.int32, device=dev)
+        self.grid_start = wp.zeros(tb, dtype=wp.int32, device=dev)
+        self.nbr = wp.zeros((ms, cfg.self_collision_neighbors if sc else 1), dtype=wp.int32, device=dev)
+        self.nbr_count = wp.zeros(ms, dtype=wp.int32, device=dev)
+        self.x_build = wp.zeros(ms, dtype=wp.vec3, device=dev)
+        self.stale = wp.ones((2, num_envs), dtype=wp.int32, device=dev)
+        self.contacts = wp.zeros(m, dtype=wp.int32, device=dev)
+        # diagnostics over the solver's life, per env (see skin_stats)
+        self.rebuilds = wp.zeros(num_envs, dtype=wp.int32, device=dev)
+        self.overflow = wp.zeros(num_envs, dtype=wp.int32, device=dev)
+        self.peak = wp.zeros(num_envs, dtype=wp.int32, device=dev)
+
+    def skin_stats(self) -> dict[str, np.ndarray]:
+        """Per-env neighbour-list counters since construction: ``rebuilds`` (list builds), ``overflow`` (particle
+        rows that hit the capacity and lost candidates; 0 on normal scenes) and ``peak`` (longest row)."""
+        return {"rebuilds": self.rebuilds.numpy(), "overflow": self.overflow.numpy(), "peak": self.peak.numpy()}
+
+    def _skin_launches(self, p: wp.array, frozen: wp.array, scale: wp.array, parity: int, rec: dict) -> list:
+        """Recorded launches that check env staleness and rebuild stale envs' lists from ``p`` (``None`` marks
+        where the exclusive scan of the bucket counts goes)."""
+        n, m, cfg = self.n, self.num_envs * self.n, self.cfg
+        reach = (1.0 + cfg.self_collision_skin) * self.thickness
+        check = wp.launch(_skin_check, dim=m, inputs=[p, self.x_build, frozen, scale, n, 0.5 * self.skin, parity],
+                          outputs=[self.stale], **rec)
+        clear = wp.launch(_grid_clear, dim=self.grid_count.shape[0], inputs=[self.stale, parity, self.table],
+                          outputs=[self.grid_count], **rec)
+        count = wp.launch(_grid_count, dim=m, inputs=[p, self.stale, parity, scale, n, 1.0 / reach, self.table],
+                          outputs=[self.grid_cell, self.grid_key, self.grid_slot, self.grid_count], **rec)
+        scatter = wp.launch(_grid_scatter, dim=m, inputs=[self.stale, parity, n, self.grid_key, self.grid_slot,
+                                                          self.grid_start], outputs=[self.grid_items], **rec)
+        build = wp.launch(_skin_build, dim=m, inputs=[p, self.rest_pos, self.stale, parity, scale, self.grid_cell,
+                                                      self.grid_items, self.grid_start, self.grid_count, n,
+                                                      self.table, self.thickness, reach, self.layer_dz],
+                          outputs=[self.x_build, self.nbr, self.nbr_count, self.rebuilds, self.overflow, self.peak],
+                          **rec)
+        return [check, clear, count, None, scatter, build]
+
+    def _run_skin(self, cmds: list, parity: int) -> None:
+        cmds[0].launch()
+        # On the CPU kernels run synchronously, so reading the flags costs nothing and skips the rebuild launches
+        # (each costs a few us even when every thread exits at once). GPUs never wait: stale envs rebuild on the
+        # device and the others' threads return early.
+        if self.device.is_cpu and not self.stale.numpy()[parity].any():
+            return
+        for cmd in cmds[1:]:
+            if cmd is None:
+                wp.utils.array_scan(self.grid_count, self.grid_start, inclusive=False)
+            else:
+                cmd.launch()
 
     def simulate(
         self,
@@ -583,26 +787,21 @@ class ClothSolver:
             constraints = [wp.launch(_constraints, dim=num_envs * count, inputs=cons_args + [0, first, count], **rec)
                            for first, count in self.colors]
         use_grid = cfg.self_collision
-        inv_cell = 1.0 / h  # cell = contact distance of an unscaled cloth: the 27 neighbour cells cover it
-        keys = wp.launch(_hash_keys, dim=m, inputs=[self.p, n, inv_cell, self.table],
-                         outputs=[self.hash_keys, self.hash_ids], **rec)
-        clear = wp.launch(_hash_clear, dim=self.bucket_start.shape[0], inputs=[self.bucket_start, self.bucket_end],
-                          **rec)
-        ranges = wp.launch(_hash_ranges, dim=m, inputs=[self.hash_keys, m, self.bucket_start, self.bucket_end],
-                           **rec)
-        collide = wp.launch(_collide, dim=m, inputs=[x, self.p, self.rest_pos, self.attached, frozen,
+        if use_grid:
+            self.stale.fill_(1)  # positions changed since the last call: every env rebuilds its list first
+            skin = [self._skin_launches(self.p, frozen, pr["scale"], parity, rec) for parity in (0, 1)]
+        collide = wp.launch(_collide, dim=m, inputs=[x, self.p, self.attached, frozen,
                                                      pr["scale"], pr["table_mu"], pr["self_mu"], fingers_on, tip, gap,
-                                                     self.finger_half, self.hash_ids, self.bucket_start,
-                                                     self.bucket_end, inv_cell, self.table,
-                                                     int(use_grid), n, 0, 0.0, h, cfg.separation_speed * sub_dt,
-                                                     self.layer_dz],
-                            outputs=[self.p2], **rec)
+                                                     self.finger_half, self.nbr, self.nbr_count,
+                                                     int(use_grid), n, 0, 0.0, h, cfg.separation_speed * sub_dt],
+                            outputs=[self.p2, self.contacts], **rec)
         update = wp.launch(_update, dim=m, inputs=[x, self.p2, frozen, n, 1.0 / sub_dt], outputs=[v], **rec)
         motion = wp.launch(_motion, dim=m, inputs=[x, self.x_start, n, 1.0 / self.control_dt],
                            outputs=[self.max_speed_env], **rec)
         settle = wp.launch(_settle, dim=num_envs, inputs=[active, 0, cfg.settle_speed, cfg.settle_steps,
                                                           cfg.max_settle_steps, self.max_speed_env],
                            outputs=[self.calm, self.since, frozen, steps], **rec)
+        checks = 0  # skin checks so far: selects the parity of the staleness flags
         for k in range(traj_len + cfg.max_settle_steps):
             kk = min(k, traj_len - 1)
             if k < traj_len:
@@ -620,10 +819,8 @@ class ClothSolver:
                 tether.launch()
                 grid_now = use_grid and s % cfg.self_collision_every == 0
                 if grid_now:
-                    keys.launch()
-                    wp.utils.radix_sort_pairs(self.hash_keys, self.hash_ids, m)
-                    clear.launch()
-                    ranges.launch()
+                    self._run_skin(skin[checks % 2], checks % 2)
+                    checks += 1
                 collide.set_param_by_name("self_collision", int(grid_now))
                 collide.launch()
                 update.launch()

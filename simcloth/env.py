@@ -215,8 +215,8 @@ class ClothEnv:
             raster.rasterize(x, occupancy, height)
 
         self._on_step = None
-        # No CUDA graph capture: the solver reads back per-env "settled" flags every control step and rebuilds
-        # the hash grid, neither of which may happen inside a captured graph.
+        # No CUDA graph capture: the solver reads back per-env "settled" flags every control step, which may not
+        # happen inside a captured graph.
         none = wp.JaxCallableGraphMode.NONE
         self._sim_ffi = wp.jax_callable(simulate, num_outputs=4, graph_mode=none)
         self._render_ffi = wp.jax_callable(render, num_outputs=3, graph_mode=none)

@@ -29,7 +29,7 @@ def _solver_case(res=RES, height=0.0, self_collision=True, **cloth):
     return mesh, springs, solver, x, wp.zeros(n, dtype=wp.vec3), params
 
 
-def _run(solver, x, v, params, tip, hold, on_step=None, active=None):
+def _run(solver, x, v, params, tip, hold, on_step=None, active=None, attach=0):
     t = tip.shape[1]
     args = dict(
         tip=wp.array(tip.astype(np.float32), dtype=wp.vec3),
@@ -39,7 +39,7 @@ def _run(solver, x, v, params, tip, hold, on_step=None, active=None):
     )
     frozen, steps, grasped = (wp.zeros(1, dtype=wp.int32) for _ in range(3))
     solver.simulate(x, v, params, args["tip"], args["gap"], args["hold"], args["active"],
-                    wp.array(np.array([0], np.int32), dtype=wp.int32), wp.zeros(1, dtype=wp.int32),
+                    wp.array(np.array([attach], np.int32), dtype=wp.int32), wp.zeros(1, dtype=wp.int32),
                     frozen, steps, grasped, on_step=on_step)
     return int(steps.numpy()[0]), int(grasped.numpy()[0])
 
@@ -239,3 +239,114 @@ def test_coloured_launches_equal_the_serial_sweep():
         wp.launch(_constraints, dim=count, inputs=args(coloured) + [0, first, count])
     np.testing.assert_array_equal(serial.numpy(), coloured.numpy())
     assert not np.array_equal(serial.numpy(), start)
+
+
+def _folded_state(mesh, h, seed=0):
+    """A towel folded onto itself with its layers 0.8 contact distances apart, jittered: many cloth contacts."""
+    rng = np.random.default_rng(seed)
+    p = mesh.vertices.astype(np.float64).copy()
+    top = p[:, 0] > 0
+    p[top, 0] = -p[top, 0]
+    p[:, 2] = 0.5 * h + np.where(top, 0.8 * h, 0.0)
+    return (p + rng.normal(0, 0.2 * h, p.shape)).astype(np.float32)
+
+
+def _brute_force_contacts(solver, mesh, p):
+    """Per particle, the partners within the contact distance that the rest-pose filter allows (O(N^2))."""
+    h = solver.thickness
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    dr = mesh.vertices[:, None] - mesh.vertices[None]
+    may = (np.hypot(dr[..., 0], dr[..., 1]) > 1.5 * h) | (np.abs(dr[..., 2]) > solver.layer_dz)
+    return (d < h) & (d > 1e-9) & may
+
+
+def test_neighbour_lists_find_every_contact_the_brute_force_finds():
+    """Lists built on a folded towel hold every contact; after moves below skin/2 they still do, without a
+    rebuild -- and a move past skin/2 flags the env."""
+    from simcloth.cloth import _collide
+
+    mesh, _, solver, _, _, params = _solver_case(res=20)
+    n, h = mesh.num_particles, solver.thickness
+    zero = wp.zeros(1, dtype=wp.int32)
+    rec = dict(record_cmd=True)
+    skin = [solver._skin_launches(solver.p, zero, params["scale"], parity, rec) for parity in (0, 1)]
+    p0 = _folded_state(mesh, h)
+    x = wp.array(p0, dtype=wp.vec3)  # previous positions (friction only)
+
+    def contacts(p):
+        solver.p.assign(p)
+        wp.launch(_collide, dim=n, inputs=[x, solver.p, solver.attached, zero, params["scale"], params["table_mu"],
+                                           params["self_mu"], zero, wp.zeros((1, 1), dtype=wp.vec3),
+                                           wp.zeros((1, 1), dtype=float), solver.finger_half, solver.nbr,
+                                           solver.nbr_count, 1, n, 0, 0.0, h, 1e-3],
+                  outputs=[solver.p2, solver.contacts])
+        return solver.contacts.numpy()
+
+    solver.p.assign(p0)
+    solver.stale.fill_(1)
+    solver._run_skin(skin[0], 0)
+    truth = _brute_force_contacts(solver, mesh, p0)
+    rows = solver.nbr.numpy()
+    counts = solver.nbr_count.numpy()
+    assert truth.sum() > n  # the fold really touches
+    for i in range(n):
+        row = rows[i, :counts[i]]
+        assert np.all(np.diff(row) > 0)  # sorted, no duplicates
+        assert set(np.flatnonzero(truth[i])) <= set(row)
+    np.testing.assert_array_equal(contacts(p0), truth.sum(1))
+    assert solver.skin_stats()["overflow"].sum() == 0
+
+    # every particle moves 0.45 skin in a random direction: still within the lists' guarantee
+    rng = np.random.default_rng(1)
+    step = rng.normal(size=p0.shape)
+    step *= 0.45 * solver.skin / np.linalg.norm(step, axis=1, keepdims=True)
+    p1 = (p0 + step).astype(np.float32)
+    solver.p.assign(p1)
+    skin[1][0].launch()  # the next check (flag row 1) alone: nobody moved past skin/2
+    assert int(solver.stale.numpy()[1, 0]) == 0
+    np.testing.assert_array_equal(contacts(p1), _brute_force_contacts(solver, mesh, p1).sum(1))
+    p2 = p1.copy()
+    p2[7] = p0[7] + np.array([0.55 * solver.skin, 0, 0], np.float32)
+    solver.p.assign(p2)
+    skin[0][0].launch()
+    assert int(solver.stale.numpy()[0, 0]) == 1
+
+
+def _drop_folded(res, **cloth):
+    """A towel folded in two (layers overlapping, jittered) dropped from 5 cm, its top layer dragged 12 cm by a
+    corner, then left to settle: many cloth contacts (without self-collision the layers merge)."""
+    mesh, _, solver, x, v, params = _solver_case(res=res, max_settle_steps=30, **cloth)
+    p = _folded_state(mesh, solver.thickness) + np.array([0, 0, 0.05], np.float32)
+    x.assign(p)
+    corner = int(np.argmax(mesh.vertices[:, 0] + mesh.vertices[:, 1]))  # (+x, +y): folded onto the top layer
+    t = 40
+    tip = np.repeat(p[corner][None, None], t, axis=1)
+    tip[0, :, 0] += np.clip(np.arange(t) - 10, 0, 20) * 0.006  # 12 cm drag after the fall
+    tip[0, :, 2] = p[corner, 2] - 0.05 + np.clip(np.arange(t) - 8, 0, 2) * 0.01
+    hold = np.zeros((1, t))
+    hold[0, 8:32] = 1
+    _, grasped = _run(solver, x, v, params, tip, hold, active=np.ones((1, t)), attach=corner)
+    assert grasped == 1
+    return x.numpy(), solver.skin_stats()
+
+
+def test_skin_changes_speed_never_the_result():
+    """Contacts within h are exact whatever the skin, and rows are sorted: bit-identical cloth."""
+    a, stats_a = _drop_folded(16, self_collision_skin=0.25)
+    b, stats_b = _drop_folded(16, self_collision_skin=1.0)
+    assert stats_a["rebuilds"][0] > stats_b["rebuilds"][0] > 1
+    assert stats_a["overflow"][0] == stats_b["overflow"][0] == 0
+    np.testing.assert_array_equal(a, b)
+    for other in (dict(self_collision=False), dict(self_collision_every=2)):  # contacts did shape the pile
+        assert np.abs(_drop_folded(16, **other)[0] - a).max() > 1e-3
+
+
+@pytest.mark.slow
+def test_no_neighbour_list_overflow_on_crumpled_32_towels():
+    env = simcloth.make_env("towel", num_envs=2, garment_params={"resolution": 32})
+    s = env.reset(jax.random.key(3))  # lift-and-drop crumpling: the densest piles
+    s = env.step(s, jnp.array([[0.0, 0.0, 0.3, 0.2], [0.1, -0.1, -0.3, 0.0]]))
+    stats = env.solver.skin_stats()
+    assert np.all(stats["overflow"] == 0)
+    assert np.all(stats["peak"] <= 0.75 * env.cfg.cloth.self_collision_neighbors)
+    assert np.all(stats["rebuilds"] > 0)
