@@ -234,3 +234,25 @@ def test_rssm_scan_unroll_gives_the_same_states():
     a, _, _ = base.infer(images, actions, is_first)
     b, _, _ = unrolled.infer(images, actions, is_first)
     _close(a["deter"], b["deter"], tol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["tssm", "rssm"])
+def test_cpu_conv_forms_equal_the_library_layers(name):
+    """The im2col / sub-pixel convolutions used on the CPU backend compute what nnx.Conv / ConvTranspose do."""
+    from worldmodel import layers
+
+    cfg = load_config(CONFIGS / f"{name}.yaml").model
+    model = build_model(cfg, 0)
+    x = jax.random.uniform(jax.random.key(0), (2, 64, 64, 3)) - 0.5
+    for layer in model.encoder.convs:
+        a, b = layers.conv(layer, x, cfg.encoder.stride, cpu=True), layers.conv(layer, x, cfg.encoder.stride, cpu=False)
+        _close(a, b, tol=1e-4)
+        x = jax.nn.relu(b)
+    y = model.decoder.dense(jax.random.normal(jax.random.key(1), (2, cfg.feature_dim)))[:, None, None, :]
+    for layer in model.decoder.deconvs:
+        s = cfg.decoder.stride
+        a, b = layers.conv_transpose(layer, y, s, cpu=True), layers.conv_transpose(layer, y, s, cpu=False)
+        assert a.shape == b.shape
+        _close(a, b, tol=1e-4)
+        y = jax.nn.elu(b)
+    assert y.shape == (2, 64, 64, 3)

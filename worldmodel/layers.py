@@ -55,14 +55,61 @@ class ConvEncoder(nnx.Module):
             for a, b, k in zip(chans[:-1], chans[1:], cfg.kernels)
         ])
         self.act = cfg.act
+        self.stride = cfg.stride
 
     def __call__(self, images):
         def run(x):
-            for conv in self.convs:
-                x = ACTS[self.act](conv(x))
+            for layer in self.convs:
+                x = ACTS[self.act](conv(layer, x, self.stride))
             return x.reshape(x.shape[0], -1).astype(jnp.float32)
 
         return _flat_apply(run, images, 3)
+
+
+def _on_cpu() -> bool:
+    return jax.default_backend() == "cpu"
+
+
+def _patch_conv(x, kernel, stride: int):
+    """VALID correlation (NHWC x HWIO) as strided slices + one matmul (im2col). Why: XLA's CPU backend computes
+    convolution gradients 2-50x slower than this form (e.g. 87 s against 2.7 s for a 13x13x64 -> 128 layer's
+    forward + backward over 2,500 frames), while cuDNN on a GPU is faster than it."""
+    k = kernel.shape[0]
+    oh, ow = (x.shape[1] - k) // stride + 1, (x.shape[2] - k) // stride + 1
+    cols = [x[:, dy: dy + stride * (oh - 1) + 1: stride, dx: dx + stride * (ow - 1) + 1: stride]
+            for dy in range(k) for dx in range(k)]
+    return jnp.concatenate(cols, -1) @ kernel.reshape(-1, kernel.shape[-1])
+
+
+def conv(layer: nnx.Conv, x, stride: int, cpu: bool | None = None):
+    """``layer(x)`` (VALID, ``stride``); on the CPU backend through :func:`_patch_conv` (same parameters)."""
+    if not (_on_cpu() if cpu is None else cpu):
+        return layer(x)
+    dt = layer.dtype or x.dtype
+    return _patch_conv(x.astype(dt), layer.kernel[...].astype(dt), stride) + layer.bias[...].astype(dt)
+
+
+def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = None):
+    """``layer(x)`` (VALID, ``stride``); on the CPU backend as one stride-1 convolution whose output channels are
+    the stride x stride output phases, interleaved afterwards (sub-pixel form, through :func:`_patch_conv`;
+    equal up to rounding). The parameters are the layer's own, so checkpoints and counts do not change."""
+    if not (_on_cpu() if cpu is None else cpu):
+        return layer(x)
+    dt = layer.dtype or x.dtype
+    kernel = layer.kernel[...].astype(dt)
+    k, _, cin, cout = kernel.shape
+    J = -(-k // stride)  # taps per phase and axis
+    # out[s*q + r] = sum_j x[q - j] * flip(kernel)[r + s*j]: per phase r a true convolution with a sub-kernel
+    wf = jnp.pad(kernel[::-1, ::-1], ((0, J * stride - k), (0, J * stride - k), (0, 0), (0, 0)))
+    sub = wf.reshape(J, stride, J, stride, cin, cout)[::-1, :, ::-1]  # (j_y, r_y, j_x, r_x, in, out), reversed
+    sub = sub.transpose(0, 2, 4, 1, 3, 5).reshape(J, J, cin, stride * stride * cout)
+    xp = jnp.pad(x.astype(dt), ((0, 0), (J - 1, J - 1), (J - 1, J - 1), (0, 0)))
+    y = _patch_conv(xp, sub, 1)
+    n, qh, qw = y.shape[:3]
+    y = y.reshape(n, qh, qw, stride, stride, cout).transpose(0, 1, 3, 2, 4, 5)
+    y = y.reshape(n, qh * stride, qw * stride, cout)
+    y = y[:, : (x.shape[1] - 1) * stride + k, : (x.shape[2] - 1) * stride + k]
+    return y + layer.bias[...].astype(dt)
 
 
 class ConvDecoder(nnx.Module):
@@ -79,13 +126,14 @@ class ConvDecoder(nnx.Module):
             for a, b, k in zip(chans[:-1], chans[1:], cfg.kernels)
         ])
         self.act = cfg.act
+        self.stride = cfg.stride
 
     def __call__(self, features):
         def run(x):
             # No activation between the dense layer and the first deconv, as in both anchors.
             x = self.dense(x)[:, None, None, :]
             for i, deconv in enumerate(self.deconvs):
-                x = deconv(x)
+                x = conv_transpose(deconv, x, self.stride)
                 if i < len(self.deconvs) - 1:
                     x = ACTS[self.act](x)
             return x.astype(jnp.float32)
