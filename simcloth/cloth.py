@@ -703,9 +703,9 @@ class ClothSolver:
         rows that hit the capacity and lost candidates; 0 on normal scenes) and ``peak`` (longest row)."""
         return {"rebuilds": self.rebuilds.numpy(), "overflow": self.overflow.numpy(), "peak": self.peak.numpy()}
 
-    def _skin_launches(self, p: wp.array, frozen: wp.array, scale: wp.array, parity: int, rec: dict) -> list:
-        """Recorded launches that check env staleness and rebuild stale envs' lists from ``p`` (``None`` marks
-        where the exclusive scan of the bucket counts goes)."""
+    def _skin_launches(self, p: wp.array, frozen: wp.array, scale: wp.array, parity: int, rec: dict) -> tuple:
+        """Recorded launches ``(check, before_scan, after_scan)``: the staleness check, then the rebuild of stale
+        envs' lists from ``p``, split where the exclusive scan of the bucket counts goes."""
         n, m, cfg = self.n, self.num_envs * self.n, self.cfg
         reach = (1.0 + cfg.self_collision_skin) * self.thickness
         check = wp.launch(_skin_check, dim=m, inputs=[p, self.x_build, frozen, scale, n, 0.5 * self.skin, parity],
@@ -721,20 +721,21 @@ class ClothSolver:
                                                       self.table, self.thickness, reach, self.layer_dz],
                           outputs=[self.x_build, self.nbr, self.nbr_count, self.rebuilds, self.overflow, self.peak],
                           **rec)
-        return [check, clear, count, None, scatter, build]
+        return check, (clear, count), (scatter, build)
 
-    def _run_skin(self, cmds: list, parity: int) -> None:
-        cmds[0].launch()
+    def _run_skin(self, cmds: tuple, parity: int) -> None:
+        check, before_scan, after_scan = cmds
+        check.launch()
         # On the CPU kernels run synchronously, so reading the flags costs nothing and skips the rebuild launches
         # (each costs a few us even when every thread exits at once). GPUs never wait: stale envs rebuild on the
         # device and the others' threads return early.
         if self.device.is_cpu and not self.stale.numpy()[parity].any():
             return
-        for cmd in cmds[1:]:
-            if cmd is None:
-                wp.utils.array_scan(self.grid_count, self.grid_start, inclusive=False)
-            else:
-                cmd.launch()
+        for cmd in before_scan:
+            cmd.launch()
+        wp.utils.array_scan(self.grid_count, self.grid_start, inclusive=False)
+        for cmd in after_scan:
+            cmd.launch()
 
     def simulate(
         self,

@@ -66,8 +66,9 @@ class ConvEncoder(nnx.Module):
         return _flat_apply(run, images, 3)
 
 
-def _on_cpu() -> bool:
-    return jax.default_backend() == "cpu"
+def _library_layer(cpu: bool | None) -> bool:
+    """Whether to call the flax layer itself: everywhere but the CPU backend (``cpu`` forces the choice)."""
+    return not (jax.default_backend() == "cpu" if cpu is None else cpu)
 
 
 def _patch_conv(x, kernel, stride: int):
@@ -83,7 +84,7 @@ def _patch_conv(x, kernel, stride: int):
 
 def conv(layer: nnx.Conv, x, stride: int, cpu: bool | None = None):
     """``layer(x)`` (VALID, ``stride``); on the CPU backend through :func:`_patch_conv` (same parameters)."""
-    if not (_on_cpu() if cpu is None else cpu):
+    if _library_layer(cpu):
         return layer(x)
     dt = layer.dtype or x.dtype
     return _patch_conv(x.astype(dt), layer.kernel[...].astype(dt), stride) + layer.bias[...].astype(dt)
@@ -93,7 +94,7 @@ def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = 
     """``layer(x)`` (VALID, ``stride``); on the CPU backend as one stride-1 convolution whose output channels are
     the stride x stride output phases, interleaved afterwards (sub-pixel form, through :func:`_patch_conv`;
     equal up to rounding). The parameters are the layer's own, so checkpoints and counts do not change."""
-    if not (_on_cpu() if cpu is None else cpu):
+    if _library_layer(cpu):
         return layer(x)
     dt = layer.dtype or x.dtype
     kernel = layer.kernel[...].astype(dt)

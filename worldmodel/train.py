@@ -258,7 +258,7 @@ def train(cfg: WorldModelConfig, episodes, out, steps: int | None = None, progre
             raise wdata.DataError("the lazy step stream was opened for another model.image config")
         if _load_into_memory(cfg.data, episodes.nbytes):
             episodes = episodes.load()
-    if isinstance(episodes, wdata.LazySteps):
+    if isinstance(episodes, wdata.LazySteps):  # still lazy: sampled on the host, window by window
         stream_steps, on_device = episodes, False
     else:
         stream_steps = wdata.to_steps(episodes, cfg.model.image)
