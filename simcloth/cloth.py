@@ -19,9 +19,9 @@ wraps cell coordinates modulo its dimensions, which made every env of a batch la
 
 One call of :meth:`ClothSolver.simulate` runs one primitive: control steps follow a precomputed gripper trajectory
 (finger poses interpolated linearly across substeps), particles in the jaw are attached when it closes and
-released when it opens, and once an env's primitive is over it settles until no particle moved faster than
-``settle_speed`` over a control step for ``settle_steps`` control steps (at most ``max_settle_steps``); settled
-envs are frozen.
+released when it opens, and once an env's primitive is over it settles until no particle's net speed over windows
+of ``settle_window`` control steps exceeded ``settle_speed`` for ``settle_steps`` control steps (at most
+``max_settle_steps``); settled envs are frozen.
 """
 
 from __future__ import annotations
@@ -56,6 +56,7 @@ class ClothConfig:
     mass_per_area: float = 3.125  # kg/m^2 -> a 0.4 m towel weighs 0.5 kg as in the benchmark
     settle_speed: float = 0.03  # m/s: at rest below this for settle_steps control steps (0.6 mm per control step)
     settle_steps: int = 10
+    settle_window: int = 5  # control steps per speed measurement (net displacement, so contact jitter cancels)
     max_settle_steps: int = 200
     max_speed: float = 10.0  # m/s clamp that keeps a bad grasp from launching particles
 
@@ -69,6 +70,7 @@ class ClothConfig:
         check(self.damping >= 0, "damping", "must be >= 0")
         check(self.settle_speed > 0, "settle_speed", "must be > 0")
         check(self.settle_steps >= 1, "settle_steps", "must be >= 1")
+        check(self.settle_window >= 1, "settle_window", "must be >= 1")
         check(self.max_settle_steps >= 0, "max_settle_steps", "must be >= 0")
         check(self.max_speed > 0, "max_speed", "must be > 0")
         check(self.separation_speed > 0, "separation_speed", "must be > 0")
@@ -537,18 +539,54 @@ def _update(
     x[i] = p[i]
 
 
+@wp.func
+def _running(active: wp.array2d(dtype=wp.int32), e: int, k: int):
+    running = int(0)
+    if k < active.shape[1]:
+        running = active[e, k]
+    return running
+
+
+@wp.kernel
+def _window_start(
+    x: wp.array(dtype=wp.vec3),
+    active: wp.array2d(dtype=wp.int32),
+    k: int,
+    window: int,
+    frozen: wp.array(dtype=wp.int32),
+    since: wp.array(dtype=wp.int32),
+    n: int,
+    x_start: wp.array(dtype=wp.vec3),
+):
+    """Remember where each particle is when its env starts a settle window (control step k)."""
+    i = wp.tid()
+    e = i // n
+    if frozen[e] != 0:
+        return
+    if _running(active, e, k) != 0 or since[e] % window == 0:
+        x_start[i] = x[i]
+
+
 @wp.kernel
 def _motion(
     x: wp.array(dtype=wp.vec3),
     x_start: wp.array(dtype=wp.vec3),
+    active: wp.array2d(dtype=wp.int32),
+    k: int,
+    window: int,
+    frozen: wp.array(dtype=wp.int32),
+    since: wp.array(dtype=wp.int32),
     n: int,
     inv_dt: float,
     max_speed_env: wp.array(dtype=float),
 ):
-    """Per-env max particle speed over a control step, from its net displacement (as SoftGym's settle test):
-    contact jitter within the step cancels out instead of keeping the cloth "moving" forever."""
+    """Per-env max particle speed over a settle window that ends at control step k, from the net displacement (as
+    SoftGym's settle test, over a longer time): contact jitter cancels instead of keeping the cloth "moving"."""
     i = wp.tid()
-    wp.atomic_max(max_speed_env, i // n, wp.length(x[i] - x_start[i]) * inv_dt)
+    e = i // n
+    if frozen[e] != 0 or _running(active, e, k) != 0 or (since[e] + 1) % window != 0:
+        return
+    wp.atomic_max(max_speed_env, e, wp.length(x[i] - x_start[i]) * inv_dt)
 
 
 @wp.kernel
@@ -602,6 +640,7 @@ def _grasp(
 def _settle(
     active: wp.array2d(dtype=wp.int32),
     k: int,
+    window: int,
     settle_speed: float,
     settle_steps: int,
     max_settle: int,
@@ -615,20 +654,18 @@ def _settle(
     if frozen[e] != 0:
         return
     steps[e] = k + 1
-    running = int(0)
-    if k < active.shape[1]:
-        running = active[e, k]
-    if running != 0:
+    if _running(active, e, k) != 0:
         calm[e] = 0
-    else:
-        since[e] = since[e] + 1
+        return
+    since[e] = since[e] + 1
+    if since[e] % window == 0:  # a settle window ended
         if max_speed_env[e] < settle_speed:
-            calm[e] = calm[e] + 1
+            calm[e] = calm[e] + window
         else:
             calm[e] = 0
-        if calm[e] >= settle_steps or since[e] >= max_settle:
-            frozen[e] = 1
-    max_speed_env[e] = 0.0
+        max_speed_env[e] = 0.0
+    if calm[e] >= settle_steps or since[e] >= max_settle:
+        frozen[e] = 1
 
 
 class ClothSolver:
@@ -797,9 +834,12 @@ class ClothSolver:
                                                      int(use_grid), n, 0, 0.0, h, cfg.separation_speed * sub_dt],
                             outputs=[self.p2, self.contacts], **rec)
         update = wp.launch(_update, dim=m, inputs=[x, self.p2, frozen, n, 1.0 / sub_dt], outputs=[v], **rec)
-        motion = wp.launch(_motion, dim=m, inputs=[x, self.x_start, n, 1.0 / self.control_dt],
-                           outputs=[self.max_speed_env], **rec)
-        settle = wp.launch(_settle, dim=num_envs, inputs=[active, 0, cfg.settle_speed, cfg.settle_steps,
+        w = cfg.settle_window
+        window = wp.launch(_window_start, dim=m, inputs=[x, active, 0, w, frozen, self.since, n],
+                           outputs=[self.x_start], **rec)
+        motion = wp.launch(_motion, dim=m, inputs=[x, self.x_start, active, 0, w, frozen, self.since, n,
+                                                   1.0 / (w * self.control_dt)], outputs=[self.max_speed_env], **rec)
+        settle = wp.launch(_settle, dim=num_envs, inputs=[active, 0, w, cfg.settle_speed, cfg.settle_steps,
                                                           cfg.max_settle_steps, self.max_speed_env],
                            outputs=[self.calm, self.since, frozen, steps], **rec)
         checks = 0  # skin checks so far: selects the parity of the staleness flags
@@ -808,7 +848,8 @@ class ClothSolver:
             if k < traj_len:
                 grasp.set_param_by_name("k", kk)
                 grasp.launch()
-            wp.copy(self.x_start, x)
+            window.set_param_by_name("k", k)
+            window.launch()
             for s in range(cfg.substeps):
                 a = float(s + 1) / cfg.substeps if k < traj_len else 1.0
                 for cmd in (predict, collide):
@@ -825,6 +866,7 @@ class ClothSolver:
                 collide.set_param_by_name("self_collision", int(grid_now))
                 collide.launch()
                 update.launch()
+            motion.set_param_by_name("k", k)
             motion.launch()
             settle.set_param_by_name("k", k)
             settle.launch()

@@ -42,7 +42,7 @@ ASSET_PATH = Path(__file__).resolve().parent / "assets" / "gripper.xml"
 
 # Segments of the primitive, in order; GripperPlan.bounds[..., i] is the sample where segment i starts.
 SEGMENTS = ("descend", "close", "grip_dwell", "lift", "carry", "lower", "place_dwell", "open", "open_dwell", "retreat")
-_LIFT, _OPEN = SEGMENTS.index("lift"), SEGMENTS.index("open")
+_LIFT, _OPEN, _RETREAT = SEGMENTS.index("lift"), SEGMENTS.index("open"), SEGMENTS.index("retreat")
 
 _ENVS_PER_THREAD = 16  # C rollouts: smallest batch share that makes an extra thread worth it
 # A move's step count is ceil(distance / per-step travel - _STEP_TOL): float noise must not add a step.
@@ -134,8 +134,10 @@ class GripperTrajectory(NamedTuple):
     tip: jax.Array  # (E, T, 3) float32 centre point between the fingertips (bottom of the jaw), world metres
     gap: jax.Array  # (E, T) float32 distance between the inner faces of the two fingers
     holding: jax.Array  # (E, T) bool: from the sample the jaw has closed until the sample it starts to open
-    active: jax.Array  # (E, T) bool: True while the primitive runs, False afterwards (the cloth then settles)
-    num_steps: jax.Array  # (E,) int32 number of active samples
+    # (E, T) bool: True until the jaw has opened and dwelt, then False: the cloth settles while the open jaw
+    # retreats above it (the cloth does not feel the retreat, and settling need not wait for it)
+    active: jax.Array
+    num_steps: jax.Array  # (E,) int32 samples until the jaw stops moving (the end of the retreat)
 
 
 def _heights(cfg: GripperConfig, xp, grasp_z):
@@ -172,7 +174,7 @@ def _segment_steps(cfg: GripperConfig, xp, carry_dist, grasp_z):
 
 
 def longest_primitive_steps(cfg: GripperConfig) -> int:
-    """Active steps of the longest primitive: corner to opposite corner, worst grasp height (NumPy)."""
+    """Samples of the longest primitive: corner to opposite corner, worst grasp height (NumPy)."""
     lo, hi = cfg.min_grasp_z, cfg.max_grasp_z
     # Step counts are piecewise monotone in the grasp height with kinks where the lift/start heights switch;
     # a fine grid plus the kinks covers the maximum.
@@ -221,7 +223,7 @@ def plan(cfg: GripperConfig, pick_xy, place_xy, grasp_z) -> GripperPlan:
     ks = jnp.arange(cfg.max_steps, dtype=jnp.int32)[None]
     holding = (ks >= bounds[:, _LIFT, None]) & (ks < bounds[:, _OPEN, None])
     num_steps = bounds[:, -1]
-    active = ks < num_steps[:, None]
+    active = ks < bounds[:, _RETREAT, None]
     return GripperPlan(targets, holding, active, num_steps, bounds, gz, lift)
 
 

@@ -123,7 +123,8 @@ def test_flags_have_one_edge_each(run):
         assert traj.active[e, 0] and not traj.holding[e, 0]
         assert not traj.active[e, -1]
         assert np.all(traj.active[e][traj.holding[e]])  # holding only while active
-        assert traj.active[e].sum() == traj.num_steps[e] == p.bounds[e, -1]
+        assert traj.num_steps[e] == p.bounds[e, -1]
+        assert traj.active[e].sum() == p.bounds[e, SEG["retreat"]] < traj.num_steps[e]  # settling overlaps the retreat
     assert len(set(traj.num_steps.tolist())) > 1  # envs finish at different steps
 
 

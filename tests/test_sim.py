@@ -88,6 +88,25 @@ def test_towel_hung_by_one_corner_stretches_no_spring_over_10_percent():
     assert strain.max() < 0.10
 
 
+@pytest.mark.parametrize("window", [1, 5])
+def test_dropped_towel_settles_in_whole_windows_and_then_stays_put(window):
+    mesh, _, solver, x, v, params = _solver_case(settle_window=window)
+    corner = mesh.keypoints["corner_00"]
+    start = x.numpy()[corner]
+    tip = np.repeat((start + np.array([0, 0, 0.3]))[None, None], 30, axis=1)  # lift a corner 0.3 m ...
+    tip[0, :12, 2] = start[2] + np.concatenate([[0.0, 0.0], np.linspace(0.03, 0.3, 10)])
+    hold = np.ones((1, 30))
+    hold[0, 0], hold[0, 25:] = 0, 0  # ... and let go at step 25
+    steps, grasped = _run(solver, x, v, params, tip, hold, active=np.arange(30)[None] < 25)
+    assert grasped == 1
+    settle = steps - 25
+    assert 10 <= settle < solver.cfg.max_settle_steps and settle % window == 0
+    p0 = x.numpy().copy()
+    after = _solver_case(settle_steps=1000, max_settle_steps=25)[2]  # keep simulating 0.5 s
+    _run(after, x, v, params, np.zeros((1, 2, 3)), np.zeros((1, 2)))
+    assert np.linalg.norm(x.numpy() - p0, axis=-1).max() < 1e-3
+
+
 @pytest.fixture(scope="module")
 def flat_env():
     # 24 per side: on coarser meshes (16) a fold/unfold is chaotic -- the grasp box then spans whole cells
