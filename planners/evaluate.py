@@ -65,7 +65,7 @@ def _producer(cfg: EvalConfig, evalset: dict, agent) -> dict:
     out = {"agent": agent.name, "evalset": evalset["fingerprint"], "steps": cfg.steps}
     if isinstance(agent, MPCAgent):
         out.update(checkpoint=str(Path(agent.checkpoint).absolute()), checkpoint_step=agent.step,
-                   cem=to_dict(cfg.cem))
+                   cem=to_dict(cfg.cem), compute_dtype=agent.compute_dtype)
     return out
 
 
@@ -110,7 +110,7 @@ def evaluate(cfg: EvalConfig, agents: list[str], out, progress: bool = True, vid
         state0 = None
         results[s.name], curves[s.name] = {}, {}
         for spec, name in zip(agents, names):
-            agent = make_agent(spec, env, cfg.cem, window)
+            agent = make_agent(spec, env, cfg.cem, window, cfg.compute_dtype)
             producer = _producer(cfg, evalset, agent)
             path = out / "records" / s.name / f"{name}.npz"
             rec = _load_record(path, producer)

@@ -74,7 +74,7 @@ def replay_evaluate(cfg: EvalConfig, agents: list[str], dataset, out, split: str
         recorded.append(part["nc"][:, 1:])
         log(f"replay: {len(sel)} {ds.garments[int(g)]} episodes x {part['action'].shape[1]} recorded states")
         for spec, name in zip(agents, names):
-            agent = make_agent(spec, env, cfg.cem, part["action"].shape[1] + 1)
+            agent = make_agent(spec, env, cfg.cem, part["action"].shape[1] + 1, cfg.compute_dtype)
             key = jax.random.fold_in(jax.random.key(cfg.seed), 2000 + int(g))
             nc_after[name].append(replay_agent(env, base, agent, part, key, progress, desc=f"replay/{name}"))
     before, recorded = np.concatenate(before), np.concatenate(recorded)

@@ -14,8 +14,9 @@ from planners import cli
 from planners.agents import make_agent
 from planners.cem import CEMConfig, on_mask
 from planners.config import load_config as eval_config
-from planners.evaluate import evaluate
+from planners.evaluate import evaluate, observation
 from planners.mpc import History, PlannerError, WorldModelPlanner
+import simcloth
 from simcloth.video import read_mp4
 from worldmodel.config import load_config
 from worldmodel.models import build_model
@@ -96,6 +97,21 @@ def test_missing_and_mismatched_checkpoints_are_clear_errors(runs, tmp_path):
         make_agent(f"m={runs / 'rssm'}", env32, SMALL_CEM, 7)
     with pytest.raises(ValueError, match="unknown agent"):
         make_agent("bogus", env, SMALL_CEM, 7)
+
+
+@pytest.mark.parametrize("kind", ["rssm", "tssm"])
+def test_mpc_agent_can_plan_in_bfloat16_from_a_float32_checkpoint(runs, kind):
+    env = simcloth.make_env("towel", num_envs=2, garment_params={"resolution": 8})
+    obs = observation(env.reset(jax.random.key(0)))
+    acts = {}
+    for dtype in ("checkpoint", "bfloat16"):
+        agent = make_agent(f"m={runs / kind}", env, SMALL_CEM, 7, dtype)
+        assert agent.compute_dtype == ("float32" if dtype == "checkpoint" else "bfloat16")
+        agent.reset(obs)
+        acts[dtype] = agent.act(obs, jax.random.key(1))[0]
+    assert np.all(np.isfinite(acts["bfloat16"])) and acts["bfloat16"].shape == (2, 4)
+    # same parameters, same keys: the low-precision plan stays near the float32 one
+    assert np.abs(acts["bfloat16"] - acts["checkpoint"]).max() < 0.5
 
 
 def test_tiny_live_eval_end_to_end(runs, tmp_path):

@@ -12,6 +12,8 @@ Layout of a run directory::
 
 from __future__ import annotations
 
+import dataclasses
+
 from pathlib import Path
 
 import jax
@@ -93,10 +95,13 @@ def read_config(path, step: int | None = None) -> WorldModelConfig:
     return config_from_dict(raw)
 
 
-def load_model(path, step: int | None = None):
-    """(model, config, step) rebuilt from a checkpoint directory alone (config read from the checkpoint)."""
+def load_model(path, step: int | None = None, compute_dtype: str | None = None):
+    """(model, config, step) rebuilt from a checkpoint directory alone (config read from the checkpoint);
+    ``compute_dtype`` overrides the saved ``model.compute_dtype`` (parameters are float32 either way)."""
     mgr, step = _open(path, step)
     cfg = read_config(path, step)
+    if compute_dtype is not None:
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, compute_dtype=compute_dtype))
     model = abstract_model(cfg.model)
     graphdef, params = nnx.split(model, nnx.Param)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, params)

@@ -30,11 +30,18 @@ def _flat_apply(fn, x, event_dims: int):
     return y.reshape(lead + y.shape[1:])
 
 
+def linear(in_dim: int, out_dim: int, *, dtype=jnp.float32, rngs: nnx.Rngs, **kw) -> nnx.Linear:
+    """A dense layer whose matmul takes ``dtype`` inputs and accumulates and returns float32. Why float32 out: on
+    XLA's CPU backend a bfloat16 x bfloat16 -> float32 dot runs 3-6x faster than a float32 one (AMX through
+    oneDNN on this project's Xeon) while a bfloat16 -> bfloat16 one runs 3x slower (docs/worldmodel.md)."""
+    return nnx.Linear(in_dim, out_dim, dtype=dtype, preferred_element_type=jnp.float32, rngs=rngs, **kw)
+
+
 class MLP(nnx.Module):
     """Dense layers ``dims[0] -> ... -> dims[-1]`` with an activation between (none after the last)."""
 
-    def __init__(self, dims, act: str, *, rngs: nnx.Rngs):
-        self.layers = nnx.List([nnx.Linear(a, b, rngs=rngs) for a, b in zip(dims[:-1], dims[1:])])
+    def __init__(self, dims, act: str, *, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.layers = nnx.List([linear(a, b, dtype=dtype, rngs=rngs) for a, b in zip(dims[:-1], dims[1:])])
         self.act = act
 
     def __call__(self, x):
@@ -119,7 +126,7 @@ class ConvDecoder(nnx.Module):
 
     def __init__(self, in_dim: int, out_channels: int, cfg: DecoderConfig, *, dtype=jnp.float32,
                  rngs: nnx.Rngs):
-        self.dense = nnx.Linear(in_dim, cfg.embed, dtype=dtype, rngs=rngs)
+        self.dense = linear(in_dim, cfg.embed, dtype=dtype, rngs=rngs)
         chans = (cfg.embed,) + tuple(cfg.channels) + (out_channels,)
         self.deconvs = nnx.List([
             nnx.ConvTranspose(a, b, (k, k), strides=(cfg.stride, cfg.stride), padding="VALID", dtype=dtype,
@@ -145,9 +152,9 @@ class ConvDecoder(nnx.Module):
 class GRUCell(nnx.Module):
     """GRU with separate input and hidden biases (PyTorch's layout, which Table 3.1's 241,200 counts)."""
 
-    def __init__(self, in_dim: int, hidden: int, *, rngs: nnx.Rngs):
-        self.ih = nnx.Linear(in_dim, 3 * hidden, rngs=rngs)
-        self.hh = nnx.Linear(hidden, 3 * hidden, kernel_init=nnx.initializers.orthogonal(), rngs=rngs)
+    def __init__(self, in_dim: int, hidden: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.ih = linear(in_dim, 3 * hidden, dtype=dtype, rngs=rngs)
+        self.hh = linear(hidden, 3 * hidden, dtype=dtype, kernel_init=nnx.initializers.orthogonal(), rngs=rngs)
 
     def __call__(self, x, h, hh=None):
         """``hh``: ``self.hh(h)`` if already computed (it broadcasts: one shared state, many inputs)."""

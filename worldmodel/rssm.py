@@ -14,7 +14,7 @@ from flax import nnx
 from worldmodel import dists
 from worldmodel.base import WorldModel, segment_starts
 from worldmodel.config import ACTION_DIM, ModelConfig
-from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, GRUCell
+from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, GRUCell, linear
 
 
 class RSSM(WorldModel):
@@ -25,15 +25,15 @@ class RSSM(WorldModel):
         self.cfg = cfg
         dtype = jnp.dtype(cfg.compute_dtype)
         self.encoder = ConvEncoder(cfg.image.in_channels, cfg.encoder, dtype=dtype, rngs=rngs)
-        self.embed_state_action = nnx.Linear(r.stoch + ACTION_DIM, r.hidden, rngs=rngs)
-        self.gru = GRUCell(r.hidden, r.deter, rngs=rngs)
-        self.prior_hidden = nnx.Linear(r.deter, r.hidden, rngs=rngs)
-        self.prior_out = nnx.Linear(r.hidden, 2 * r.stoch, rngs=rngs)
-        self.post_hidden = nnx.Linear(r.deter + cfg.embed_dim, r.hidden, rngs=rngs)
-        self.post_out = nnx.Linear(r.hidden, 2 * r.stoch, rngs=rngs)
+        self.embed_state_action = linear(r.stoch + ACTION_DIM, r.hidden, dtype=dtype, rngs=rngs)
+        self.gru = GRUCell(r.hidden, r.deter, dtype=dtype, rngs=rngs)
+        self.prior_hidden = linear(r.deter, r.hidden, dtype=dtype, rngs=rngs)
+        self.prior_out = linear(r.hidden, 2 * r.stoch, dtype=dtype, rngs=rngs)
+        self.post_hidden = linear(r.deter + cfg.embed_dim, r.hidden, dtype=dtype, rngs=rngs)
+        self.post_out = linear(r.hidden, 2 * r.stoch, dtype=dtype, rngs=rngs)
         self.decoder = ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, dtype=dtype, rngs=rngs)
         rw = cfg.reward
-        self.reward_head = MLP([cfg.feature_dim] + [rw.units] * rw.layers + [1], rw.act, rngs=rngs)
+        self.reward_head = MLP([cfg.feature_dim] + [rw.units] * rw.layers + [1], rw.act, dtype=dtype, rngs=rngs)
 
     def param_groups(self):
         return {

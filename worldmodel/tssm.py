@@ -23,7 +23,7 @@ from flax import nnx
 from worldmodel import dists
 from worldmodel.base import WorldModel, broadcast_context, segment_starts
 from worldmodel.config import ACTION_DIM, ModelConfig, TSSMConfig
-from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout
+from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout, linear
 
 
 def sinusoid(pos, dim: int):
@@ -43,13 +43,13 @@ class Block(nnx.Module):
         d, w = cfg.d_model, cfg.heads * cfg.head_dim
         self.cfg = cfg
         self.ln_attn = nnx.LayerNorm(d, rngs=rngs)
-        self.q = nnx.Linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
-        self.k = nnx.Linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
-        self.v = nnx.Linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
-        self.out = nnx.Linear(w, d, use_bias=False, dtype=dtype, rngs=rngs)
+        self.q = linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
+        self.k = linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
+        self.v = linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
+        self.out = linear(w, d, use_bias=False, dtype=dtype, rngs=rngs)
         self.ln_ffn = nnx.LayerNorm(d, rngs=rngs)
-        self.ffn_in = nnx.Linear(d, cfg.ffn, dtype=dtype, rngs=rngs)
-        self.ffn_out = nnx.Linear(cfg.ffn, d, dtype=dtype, rngs=rngs)
+        self.ffn_in = linear(d, cfg.ffn, dtype=dtype, rngs=rngs)
+        self.ffn_out = linear(cfg.ffn, d, dtype=dtype, rngs=rngs)
 
     def qkv(self, x):
         xn = self.ln_attn(x)
@@ -75,13 +75,13 @@ class TSSM(WorldModel):
         dtype = jnp.dtype(cfg.compute_dtype)
         self.encoder = ConvEncoder(cfg.image.in_channels, cfg.encoder, dtype=dtype, rngs=rngs)
         stat_dim = 2 * t.stoch_size if t.stoch == "gaussian" else t.stoch_flat
-        self.post_net = MLP([cfg.embed_dim, t.hidden, stat_dim], "elu", rngs=rngs)
-        self.token_net = nnx.Linear(t.stoch_flat + ACTION_DIM, t.d_model, rngs=rngs)
+        self.post_net = MLP([cfg.embed_dim, t.hidden, stat_dim], "elu", dtype=dtype, rngs=rngs)
+        self.token_net = linear(t.stoch_flat + ACTION_DIM, t.d_model, dtype=dtype, rngs=rngs)
         self.blocks = nnx.List([Block(t, dtype=dtype, rngs=rngs) for _ in range(t.layers)])
-        self.prior_net = MLP([t.d_model, t.hidden, stat_dim], "elu", rngs=rngs)
+        self.prior_net = MLP([t.d_model, t.hidden, stat_dim], "elu", dtype=dtype, rngs=rngs)
         self.decoder = ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, dtype=dtype, rngs=rngs)
         rw = cfg.reward
-        self.reward_head = MLP([cfg.feature_dim] + [rw.units] * rw.layers + [1], rw.act, rngs=rngs)
+        self.reward_head = MLP([cfg.feature_dim] + [rw.units] * rw.layers + [1], rw.act, dtype=dtype, rngs=rngs)
 
     def param_groups(self):
         groups = {"encoder": [self.encoder]}
