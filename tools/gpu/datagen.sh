@@ -7,7 +7,7 @@
 #   bash tools/gpu/datagen.sh [SECONDS]     # datagen stops starting segments at this deadline (default 420)
 #
 # Environment: DATA (default /tmp/towel50k), EPISODES (default 2560 = 51,200 transitions), SEGMENT (episodes per
-# segment = simulator batch, default 512), SIM=0 skips the simulator benchmark.
+# segment = simulator batch, default 512), SIM=0 skips the simulator benchmark, SIM_REPEATS (default 2).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/dg}; D=${DATA:-/tmp/towel50k}; EPISODES=${EPISODES:-2560}; SEGMENT=${SEGMENT:-512}
@@ -15,7 +15,7 @@ END=$(( $(date +%s) + ${1:-420} ))
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 if [ "${SIM:-1}" != 0 ]; then
-  timeout 150 python3 benchmarks/sim.py --garments towel64 --envs 1024 --self-collision on --repeats 2 2>&1 \
+  timeout 150 python3 benchmarks/sim.py --garments towel64 --envs 1024 --self-collision on --repeats "${SIM_REPEATS:-2}" 2>&1 \
     | grep '^{' | tee -a "$OUT/sim.jsonl"
 fi
 t=$(( END - $(date +%s) ))
