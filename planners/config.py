@@ -50,8 +50,9 @@ class EvalConfig:
     sets: tuple[EvalSetConfig, ...] = (EvalSetConfig(),)  # eval sets every agent runs on; [{}] = one default set
     sim: dict[str, Any] = dataclasses.field(default_factory=dict)  # simcloth.make_env overrides
     cem: CEMConfig = CEMConfig()  # the planner of the world-model MPC agents
-    # bfloat16 halves CPU planning time (bfloat16 dots with float32 accumulation; docs/planners.md)
-    compute_dtype: Literal["checkpoint", "float32", "bfloat16"] = "checkpoint"  # MPC planning precision; checkpoint = the model's own
+    # Precision the MPC agents plan in; "checkpoint" = the model's own compute_dtype. bfloat16 halves CPU planning
+    # time (docs/planners.md).
+    compute_dtype: Literal["checkpoint", "float32", "bfloat16"] = "checkpoint"
     video: VideoConfig = VideoConfig()  # which episodes are rendered as videos, and how
 
     def __post_init__(self):

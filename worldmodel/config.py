@@ -175,8 +175,9 @@ class ModelConfig:
     reward: RewardConfig | None = None  # reward MLP; null: the defaults of kind
     rssm: RSSMConfig = RSSMConfig()  # transition sizes used when kind is rssm
     tssm: TSSMConfig = TSSMConfig()  # transition sizes used when kind is tssm
-    # Arithmetic of the convolutions and transformer layers; parameters, LayerNorm, distributions and losses stay
-    # float32, so checkpoints are the same either way. bfloat16 halves the memory traffic of the image stacks.
+    # Arithmetic of the convolutions and dense layers (dense layers accumulate in float32); parameters, LayerNorm,
+    # distributions and losses stay float32, so checkpoints are the same either way. bfloat16 halves the memory
+    # traffic of the image stacks.
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
 
     def __post_init__(self):
