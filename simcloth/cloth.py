@@ -548,29 +548,8 @@ def _running(active: wp.array2d(dtype=wp.int32), e: int, k: int):
 
 
 @wp.kernel
-def _window_start(
-    x: wp.array(dtype=wp.vec3),
-    active: wp.array2d(dtype=wp.int32),
-    k: int,
-    window: int,
-    frozen: wp.array(dtype=wp.int32),
-    since: wp.array(dtype=wp.int32),
-    n: int,
-    x_start: wp.array(dtype=wp.vec3),
-):
-    """Remember where each particle is when its env starts a settle window (control step k)."""
-    i = wp.tid()
-    e = i // n
-    if frozen[e] != 0:
-        return
-    if _running(active, e, k) != 0 or since[e] % window == 0:
-        x_start[i] = x[i]
-
-
-@wp.kernel
 def _motion(
     x: wp.array(dtype=wp.vec3),
-    x_start: wp.array(dtype=wp.vec3),
     active: wp.array2d(dtype=wp.int32),
     k: int,
     window: int,
@@ -578,15 +557,22 @@ def _motion(
     since: wp.array(dtype=wp.int32),
     n: int,
     inv_dt: float,
+    x_start: wp.array(dtype=wp.vec3),
     max_speed_env: wp.array(dtype=float),
 ):
-    """Per-env max particle speed over a settle window that ends at control step k, from the net displacement (as
-    SoftGym's settle test, over a longer time): contact jitter cancels instead of keeping the cloth "moving"."""
+    """After control step k: per-env max particle speed over a settle window that ends here, from the net
+    displacement (SoftGym's settle test over a longer time: contact jitter cancels instead of keeping the cloth
+    "moving"), then where each particle is if step k + 1 starts a window."""
     i = wp.tid()
     e = i // n
-    if frozen[e] != 0 or _running(active, e, k) != 0 or (since[e] + 1) % window != 0:
+    if frozen[e] != 0:
         return
-    wp.atomic_max(max_speed_env, e, wp.length(x[i] - x_start[i]) * inv_dt)
+    running = _running(active, e, k)
+    nxt = since[e] + 1 - running  # settle steps at the start of step k + 1 (_settle counts this one after us)
+    if running == 0 and nxt % window == 0:
+        wp.atomic_max(max_speed_env, e, wp.length(x[i] - x_start[i]) * inv_dt)
+    if _running(active, e, k + 1) != 0 or nxt % window == 0:
+        x_start[i] = x[i]
 
 
 @wp.kernel
@@ -835,21 +821,18 @@ class ClothSolver:
                             outputs=[self.p2, self.contacts], **rec)
         update = wp.launch(_update, dim=m, inputs=[x, self.p2, frozen, n, 1.0 / sub_dt], outputs=[v], **rec)
         w = cfg.settle_window
-        window = wp.launch(_window_start, dim=m, inputs=[x, active, 0, w, frozen, self.since, n],
-                           outputs=[self.x_start], **rec)
-        motion = wp.launch(_motion, dim=m, inputs=[x, self.x_start, active, 0, w, frozen, self.since, n,
-                                                   1.0 / (w * self.control_dt)], outputs=[self.max_speed_env], **rec)
+        motion = wp.launch(_motion, dim=m, inputs=[x, active, 0, w, frozen, self.since, n, 1.0 / (w * self.control_dt)],
+                           outputs=[self.x_start, self.max_speed_env], **rec)
         settle = wp.launch(_settle, dim=num_envs, inputs=[active, 0, w, cfg.settle_speed, cfg.settle_steps,
                                                           cfg.max_settle_steps, self.max_speed_env],
                            outputs=[self.calm, self.since, frozen, steps], **rec)
+        wp.copy(self.x_start, x)  # step 0 starts a settle window (or the primitive)
         checks = 0  # skin checks so far: selects the parity of the staleness flags
         for k in range(traj_len + cfg.max_settle_steps):
             kk = min(k, traj_len - 1)
             if k < traj_len:
                 grasp.set_param_by_name("k", kk)
                 grasp.launch()
-            window.set_param_by_name("k", k)
-            window.launch()
             for s in range(cfg.substeps):
                 a = float(s + 1) / cfg.substeps if k < traj_len else 1.0
                 for cmd in (predict, collide):
