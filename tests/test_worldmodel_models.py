@@ -251,8 +251,50 @@ def test_cpu_conv_forms_equal_the_library_layers(name):
     y = model.decoder.dense(jax.random.normal(jax.random.key(1), (2, cfg.feature_dim)))[:, None, None, :]
     for layer in model.decoder.deconvs:
         s = cfg.decoder.stride
-        a, b = layers.conv_transpose(layer, y, s, cpu=True), layers.conv_transpose(layer, y, s, cpu=False)
-        assert a.shape == b.shape
-        _close(a, b, tol=1e-4)
+        b = layers.conv_transpose(layer, y, s, cpu=False)
+        for form in (None, "patch", "scatter"):
+            a = layers.conv_transpose(layer, y, s, cpu=True, form=form)
+            assert a.shape == b.shape
+            _close(a, b, tol=1e-4)
         y = jax.nn.elu(b)
     assert y.shape == (2, 64, 64, 3)
+
+
+def test_cpu_transposed_conv_forms_have_the_library_gradients():
+    """The col2im form's hand-written gradient (and im2col's automatic one) equal the library layer's."""
+    from worldmodel import layers
+
+    layer = nnx.ConvTranspose(8, 3, (6, 6), strides=(2, 2), padding="VALID", rngs=nnx.Rngs(0))
+    x = jax.random.normal(jax.random.key(0), (2, 5, 4, 8))
+    w = jax.random.normal(jax.random.key(1), (2, 14, 12, 3))
+
+    def grads(**kw):
+        def f(params, x):
+            return jnp.sum(w * layers.conv_transpose(nnx.merge(graphdef, params), x, 2, **kw) ** 2)
+
+        graphdef, params = nnx.split(layer)
+        return jax.grad(f, argnums=(0, 1))(params, x)
+
+    want = grads(cpu=False)
+    for form in ("patch", "scatter"):
+        got = grads(cpu=True, form=form)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            _close(a, b, tol=1e-4)
+
+
+def test_cpu_decoder_in_pieces_equals_the_whole_batch(monkeypatch):
+    """On the CPU the decoder runs CPU_FRAMES_PER_PIECE frames at a time (padding the last piece): same outputs
+    and gradients as one pass over all frames."""
+    from worldmodel import layers
+
+    model = build_model(load_config(CONFIGS / "rssm-tiny.yaml").model, 0)
+    graphdef, params = nnx.split(model)
+    feats = jax.random.normal(jax.random.key(0), (2, 7, model.cfg.feature_dim))
+
+    def run(params):
+        out = nnx.merge(graphdef, params).decoder(feats)
+        return out, jax.grad(lambda p: jnp.sum(nnx.merge(graphdef, p).decoder(feats) ** 2))(params)
+
+    whole = run(params)
+    monkeypatch.setattr(layers, "CPU_FRAMES_PER_PIECE", 3)  # 14 frames: 5 pieces, the last one padded
+    _close(run(params), whole, tol=1e-4)

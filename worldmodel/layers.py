@@ -23,10 +23,25 @@ def dropout(x, rate: float, key):
     return jnp.where(keep, x / (1.0 - rate), 0.0)
 
 
-def _flat_apply(fn, x, event_dims: int):
-    """Apply ``fn`` to ``x`` with all leading (batch, time) axes folded into one."""
+# Frames per piece when the CPU backend runs the decoder piece by piece: small enough that a piece's im2col patches
+# stay in cache (RSSM decoder forward + backward over 2,500 frames: 10.7 s whole, 5.3-6.6 s in pieces of 10-125).
+# The encoder gains nothing from it.
+CPU_FRAMES_PER_PIECE = 50
+
+
+def _flat_apply(fn, x, event_dims: int, pieces: bool = False):
+    """Apply ``fn`` to ``x`` with all leading (batch, time) axes folded into one; with ``pieces`` on the CPU
+    backend, ``CPU_FRAMES_PER_PIECE`` frames at a time (``fn`` must treat frames independently)."""
     lead = x.shape[: x.ndim - event_dims]
-    y = fn(x.reshape((-1,) + x.shape[x.ndim - event_dims:]))
+    x = x.reshape((-1,) + x.shape[x.ndim - event_dims:])
+    n, k = x.shape[0], CPU_FRAMES_PER_PIECE
+    if pieces and n > k and not _library_layer(None):
+        m = -(-n // k)
+        xs = jnp.pad(x, [(0, m * k - n)] + [(0, 0)] * event_dims).reshape((m, k) + x.shape[1:])
+        y = jax.lax.map(fn, xs)
+        y = y.reshape((m * k,) + y.shape[2:])[:n]
+    else:
+        y = fn(x)
     return y.reshape(lead + y.shape[1:])
 
 
@@ -79,13 +94,24 @@ def _library_layer(cpu: bool | None) -> bool:
 
 
 def _patch_conv(x, kernel, stride: int):
-    """VALID correlation (NHWC x HWIO) as strided slices + one matmul (im2col). Why: XLA's CPU backend computes
+    """VALID correlation (NHWC x HWIO) as unit-stride slices + one matmul (im2col). Why: XLA's CPU backend computes
     convolution gradients 2-50x slower than this form (e.g. 87 s against 2.7 s for a 13x13x64 -> 128 layer's
-    forward + backward over 2,500 frames), while cuDNN on a GPU is faster than it."""
+    forward + backward over 2,500 frames), while cuDNN on a GPU is faster than it. A strided convolution first
+    folds each stride x stride block of pixels into channels (space-to-depth), which turns it into a stride-1 one
+    with ceil(k / stride)^2 taps: fewer, contiguous slices than k^2 strided ones."""
     k = kernel.shape[0]
     oh, ow = (x.shape[1] - k) // stride + 1, (x.shape[2] - k) // stride + 1
-    cols = [x[:, dy: dy + stride * (oh - 1) + 1: stride, dx: dx + stride * (ow - 1) + 1: stride]
-            for dy in range(k) for dx in range(k)]
+    if stride > 1:
+        s, J = stride, -(-k // stride)
+        H, W = s * (oh + J - 1), s * (ow + J - 1)  # the rows/columns the taps read, zero-padded to whole blocks
+        x = x[:, :H, :W]
+        x = jnp.pad(x, ((0, 0), (0, H - x.shape[1]), (0, W - x.shape[2]), (0, 0)))
+        n, c = x.shape[0], x.shape[-1]
+        x = x.reshape(n, H // s, s, W // s, s, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, H // s, W // s, s * s * c)
+        kernel = jnp.pad(kernel, ((0, J * s - k), (0, J * s - k), (0, 0), (0, 0)))
+        kernel = kernel.reshape(J, s, J, s, c, kernel.shape[-1]).transpose(0, 2, 1, 3, 4, 5)
+        k = J
+    cols = [x[:, dy: dy + oh, dx: dx + ow] for dy in range(k) for dx in range(k)]
     return jnp.concatenate(cols, -1) @ kernel.reshape(-1, kernel.shape[-1])
 
 
@@ -97,10 +123,46 @@ def conv(layer: nnx.Conv, x, stride: int, cpu: bool | None = None):
     return _patch_conv(x.astype(dt), layer.kernel[...].astype(dt), stride) + layer.bias[...].astype(dt)
 
 
-def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = None):
+@jax.custom_vjp
+def _shift_sum(z):
+    """y (N, h + J - 1, w + J - 1, C) with y[q, p] = sum_ab z[q - J + 1 + a, p - J + 1 + b, a, b] for z (N, h, w, J, J,
+    C), zero outside. The gradient is written out because XLA would otherwise scatter into J x J zero tensors of
+    z's padded size (tens of GB at a decoder's size); it is J x J slices of the output gradient (im2col)."""
+    J = z.shape[3]
+    zp = jnp.pad(z, ((0, 0), (J - 1, J - 1), (J - 1, J - 1), (0, 0), (0, 0), (0, 0)))
+    qh, qw = z.shape[1] + J - 1, z.shape[2] + J - 1
+    return sum(zp[:, a: a + qh, b: b + qw, a, b] for a in range(J) for b in range(J))
+
+
+def _shift_sum_fwd(z):
+    return _shift_sum(z), z.shape
+
+
+def _shift_sum_bwd(shape, g):
+    _, h, w, J = shape[:4]
+    rows = [jnp.stack([g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + w] for b in range(J)], 3)
+            for a in range(J)]
+    return (jnp.stack(rows, 3),)
+
+
+_shift_sum.defvjp(_shift_sum_fwd, _shift_sum_bwd)
+
+
+def _scatter_conv(x, sub):
+    """What ``_patch_conv`` computes on ``x`` padded by J - 1 on each side with the (J, J, in, out) kernel ``sub``,
+    as one matmul per input pixel followed by J x J shifted adds (col2im). It moves fewer bytes than im2col when
+    the input is small against the output (the 1x1 map entering a decoder, or a wide map leaving it in 3 or 6
+    channels)."""
+    J, c = sub.shape[0], sub.shape[-1]
+    n, h, w, cin = x.shape
+    return _shift_sum((x @ sub.transpose(2, 0, 1, 3).reshape(cin, J * J * c)).reshape(n, h, w, J, J, c))
+
+
+def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = None, form: str | None = None):
     """``layer(x)`` (VALID, ``stride``); on the CPU backend as one stride-1 convolution whose output channels are
-    the stride x stride output phases, interleaved afterwards (sub-pixel form, through :func:`_patch_conv`;
-    equal up to rounding). The parameters are the layer's own, so checkpoints and counts do not change."""
+    the stride x stride output phases, interleaved afterwards (sub-pixel form; equal up to rounding). That
+    convolution runs as im2col or col2im (``form`` "patch" / "scatter"; by default whichever moves fewer bytes:
+    the im2col patches against the col2im matmul's output). The parameters are the layer's own, so checkpoints and counts do not change."""
     if _library_layer(cpu):
         return layer(x)
     dt = layer.dtype or x.dtype
@@ -111,12 +173,18 @@ def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = 
     wf = jnp.pad(kernel[::-1, ::-1], ((0, J * stride - k), (0, J * stride - k), (0, 0), (0, 0)))
     sub = wf.reshape(J, stride, J, stride, cin, cout)[::-1, :, ::-1]  # (j_y, r_y, j_x, r_x, in, out), reversed
     sub = sub.transpose(0, 2, 4, 1, 3, 5).reshape(J, J, cin, stride * stride * cout)
-    xp = jnp.pad(x.astype(dt), ((0, 0), (J - 1, J - 1), (J - 1, J - 1), (0, 0)))
-    y = _patch_conv(xp, sub, 1)
+    h, w = x.shape[1:3]
+    if form is None:
+        form = "scatter" if h * w * stride * stride * cout < (h + J - 1) * (w + J - 1) * cin else "patch"
+    if form == "scatter":
+        y = _scatter_conv(x.astype(dt), sub)
+    else:
+        xp = jnp.pad(x.astype(dt), ((0, 0), (J - 1, J - 1), (J - 1, J - 1), (0, 0)))
+        y = _patch_conv(xp, sub, 1)
     n, qh, qw = y.shape[:3]
     y = y.reshape(n, qh, qw, stride, stride, cout).transpose(0, 1, 3, 2, 4, 5)
     y = y.reshape(n, qh * stride, qw * stride, cout)
-    y = y[:, : (x.shape[1] - 1) * stride + k, : (x.shape[2] - 1) * stride + k]
+    y = y[:, : (h - 1) * stride + k, : (w - 1) * stride + k]
     return y + layer.bias[...].astype(dt)
 
 
@@ -146,7 +214,7 @@ class ConvDecoder(nnx.Module):
                     x = ACTS[self.act](x)
             return x.astype(jnp.float32)
 
-        return _flat_apply(run, features, 1)
+        return _flat_apply(run, features, 1, pieces=True)
 
 
 class GRUCell(nnx.Module):
