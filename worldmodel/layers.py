@@ -205,16 +205,23 @@ class ConvDecoder(nnx.Module):
         self.stride = cfg.stride
 
     def __call__(self, features):
-        def run(x):
-            # No activation between the dense layer and the first deconv, as in both anchors.
-            x = self.dense(x)[:, None, None, :]
-            for i, deconv in enumerate(self.deconvs):
-                x = conv_transpose(deconv, x, self.stride)
-                if i < len(self.deconvs) - 1:
-                    x = ACTS[self.act](x)
-            return x.astype(jnp.float32)
+        last = len(self.deconvs) - 1
 
-        return _flat_apply(run, features, 1, pieces=True)
+        def layers(x, idx):
+            for i in idx:
+                x = conv_transpose(self.deconvs[i], x, self.stride)
+                if i < last:
+                    x = ACTS[self.act](x)
+            return x
+
+        def head(x):
+            # No activation between the dense layer and the first deconv, as in both anchors.
+            return layers(self.dense(x)[:, None, None, :], [0])
+
+        # The dense layer and the first deconv (a 1x1 input: plain matmuls) run on the whole batch, where their
+        # matmuls are efficient; the rest, whose patches are large, in pieces on the CPU.
+        x = _flat_apply(head, features, 1)
+        return _flat_apply(lambda x: layers(x, range(1, last + 1)).astype(jnp.float32), x, 3, pieces=True)
 
 
 class GRUCell(nnx.Module):
