@@ -162,7 +162,8 @@ def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = 
     """``layer(x)`` (VALID, ``stride``); on the CPU backend as one stride-1 convolution whose output channels are
     the stride x stride output phases, interleaved afterwards (sub-pixel form; equal up to rounding). That
     convolution runs as im2col or col2im (``form`` "patch" / "scatter"; by default whichever moves fewer bytes:
-    the im2col patches against the col2im matmul's output). The parameters are the layer's own, so checkpoints and counts do not change."""
+    the im2col patches against the col2im matmul's output). The parameters are the layer's own, so checkpoints
+    and counts do not change."""
     if _library_layer(cpu):
         return layer(x)
     dt = layer.dtype or x.dtype
@@ -207,7 +208,7 @@ class ConvDecoder(nnx.Module):
     def __call__(self, features):
         last = len(self.deconvs) - 1
 
-        def layers(x, idx):
+        def run(x, idx):
             for i in idx:
                 x = conv_transpose(self.deconvs[i], x, self.stride)
                 if i < last:
@@ -216,12 +217,12 @@ class ConvDecoder(nnx.Module):
 
         def head(x):
             # No activation between the dense layer and the first deconv, as in both anchors.
-            return layers(self.dense(x)[:, None, None, :], [0])
+            return run(self.dense(x)[:, None, None, :], [0])
 
         # The dense layer and the first deconv (a 1x1 input: plain matmuls) run on the whole batch, where their
         # matmuls are efficient; the rest, whose patches are large, in pieces on the CPU.
         x = _flat_apply(head, features, 1)
-        return _flat_apply(lambda x: layers(x, range(1, last + 1)).astype(jnp.float32), x, 3, pieces=True)
+        return _flat_apply(lambda x: run(x, range(1, last + 1)).astype(jnp.float32), x, 3, pieces=True)
 
 
 class GRUCell(nnx.Module):
