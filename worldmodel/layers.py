@@ -140,9 +140,8 @@ def _shift_sum_fwd(z):
 
 def _shift_sum_bwd(shape, g):
     _, h, w, J = shape[:4]
-    rows = [jnp.stack([g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + w] for b in range(J)], 3)
-            for a in range(J)]
-    return (jnp.stack(rows, 3),)
+    taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + w] for a in range(J) for b in range(J)]
+    return (jnp.stack(taps, 3).reshape(shape),)
 
 
 _shift_sum.defvjp(_shift_sum_fwd, _shift_sum_bwd)
