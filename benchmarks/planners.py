@@ -40,7 +40,8 @@ def _device():
     return f"{d.platform}:{getattr(d, 'device_kind', '?')}"
 
 
-def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int, overrides=()) -> dict:
+def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int, overrides=(),
+               profile: str | None = None) -> dict:
     cfg = load_config(CONFIGS / f"{name}.yaml", list(overrides))
     planner = WorldModelPlanner(build_model(cfg.model), cfg, cem, window=21)
     eps = episodes(n=envs, T=observed, size=64, seed=0)
@@ -59,6 +60,9 @@ def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int
         t0 = time.perf_counter()
         planner.plan(img, act, first, masks, jax.random.key(i + 1))
         times.append(time.perf_counter() - t0)
+    if profile:  # one more step under XLA's profiler (a Perfetto trace: per-op device time)
+        with jax.profiler.trace(f"{profile}/{name}-{envs}", create_perfetto_trace=True):
+            planner.plan(img, act, first, masks, jax.random.key(repeats + 1))
     step_ms = 1e3 * float(np.median(times))
     return {"bench": "plan", "model": name, "envs": envs, "population": cem.population,
             "iterations": cem.iterations, "horizon": cem.horizon, "observed_steps": observed,
@@ -106,6 +110,7 @@ def main():
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--resolution", type=int, default=64, help="towel particles per side (live)")
+    p.add_argument("--profile", metavar="DIR", help="also trace one planning step into DIR (jax.profiler)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="world-model config override, e.g. model.compute_dtype=bfloat16")
     args = p.parse_args()
@@ -116,7 +121,8 @@ def main():
         return
     for name in args.models:
         for envs in args.envs:
-            print(json.dumps(bench_plan(name, envs, cem, args.observed, args.repeats, args.set)), flush=True)
+            print(json.dumps(bench_plan(name, envs, cem, args.observed, args.repeats, args.set,
+                                               args.profile)), flush=True)
 
 
 if __name__ == "__main__":

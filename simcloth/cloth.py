@@ -3,8 +3,9 @@
 Model: particles joined by stretch/shear and bend distance constraints, solved with XPBD "small steps" (many
 substeps, one Gauss-Seidel sweep each; Macklin et al. 2019, "Small Steps in Physics Simulation"). Every substep
 predicts positions under gravity, sweeps the constraints colour by colour (no two constraints of a colour share a
-particle: one launch per colour on the GPU, the same order serially in one launch per env on the CPU), applies
-long-range attachments to a grasped particle, resolves particle self-collision (neighbour lists), one-way
+particle), applies long-range attachments to a grasped particle -- these passes fused into one kernel with a
+thread block per env and its positions in shared memory (see :func:`_solve_kernel`), or split into a launch each
+and, on the GPU, one per colour -- resolves particle self-collision (neighbour lists), one-way
 collision with the gripper's finger boxes and table contact with Coulomb friction in one Jacobi pass, then derives
 velocities from the position change. Contact pushes are capped per substep so a deep overlap never launches the
 cloth. No float atomics touch positions, so a batch is bit-identical to its envs stepped alone on the CPU.
@@ -52,6 +53,8 @@ class ClothConfig:
     self_collision_every: int = 1  # resolve cloth-cloth contacts every N-th substep (N > 1 trades accuracy for speed)
     self_collision_skin: float = 0.75  # neighbour-list margin in contact distances; lists rebuilt after a skin/2 move
     self_collision_neighbors: int = 64  # neighbour-list capacity per particle (overflow is counted: skin_stats)
+    solver: str = "auto"  # "fused": predict + constraints + tether in one launch per substep; "split": a launch each
+    solver_threads: int = 256  # threads per env (one block) of the fused solve on a GPU
     separation_speed: float = 1.0  # m/s: cap on how fast contacts (cloth-cloth, fingers) push particles out
     mass_per_area: float = 3.125  # kg/m^2 -> a 0.4 m towel weighs 0.5 kg as in the benchmark
     settle_speed: float = 0.03  # m/s: at rest below this for settle_steps control steps (0.6 mm per control step)
@@ -77,8 +80,11 @@ class ClothConfig:
         check(self.self_collision_every >= 1, "self_collision_every", "must be >= 1")
         check(self.self_collision_skin > 0, "self_collision_skin", "must be > 0")
         check(self.self_collision_neighbors >= 1, "self_collision_neighbors", "must be >= 1")
+        check(self.solver in ("auto", "fused", "split"), "solver", f"must be auto, fused or split, got {self.solver!r}")
+        check(self.solver_threads >= 1, "solver_threads", "must be >= 1")
 
 
+FUSED_MAX_SHARED_BYTES = 160 * 1024  # "auto" fuses on a GPU up to this much shared memory per env (H100: 227 kB)
 ROW = wp.constant(16)  # hash buckets per row of cells along x: a row's neighbouring cells are neighbouring buckets
 
 
@@ -108,6 +114,16 @@ def _lerp_gap(gap: wp.array2d(dtype=float), e: int, k: int, a: float):
     return gap[e, wp.max(k - 1, 0)] * (1.0 - a) + gap[e, k] * a
 
 
+@wp.func
+def _predicted(x: wp.vec3, v: wp.vec3, dt: float, gravity: float, damping: float, max_speed: float):
+    """A free particle's position after one substep of gravity and damping (speed clamped)."""
+    vel = (v + wp.vec3(0.0, 0.0, gravity * dt)) * wp.max(0.0, 1.0 - damping * dt)
+    s = wp.length(vel)
+    if s > max_speed:
+        vel = vel * (max_speed / s)
+    return x + vel * dt
+
+
 @wp.kernel
 def _predict(
     x: wp.array(dtype=wp.vec3),
@@ -132,11 +148,7 @@ def _predict(
     elif attached[i] != 0:
         p[i] = _lerp_tip(tip, e, k, a) + attach_offset[i]
     else:
-        vel = (v[i] + wp.vec3(0.0, 0.0, gravity * dt)) * wp.max(0.0, 1.0 - damping * dt)
-        s = wp.length(vel)
-        if s > max_speed:
-            vel = vel * (max_speed / s)
-        p[i] = x[i] + vel * dt
+        p[i] = _predicted(x[i], v[i], dt, gravity, damping, max_speed)
 
 
 @wp.func
@@ -316,6 +328,35 @@ def _skin_build(
 
 
 @wp.func
+def _xpbd_shift(pi: wp.vec3, pj: wp.vec3, wi: float, wj: float, alpha: float, rest: float, inv_dt2: float):
+    """XPBD distance constraint between two particles (one iteration, lambda starting at 0): the shift of i
+    (subtract it) and of j (add it)."""
+    denom = wi + wj + alpha * inv_dt2
+    d = pi - pj
+    dist = wp.length(d)
+    lam = float(0.0)
+    if denom > 0.0 and dist > 1.0e-9:
+        lam = (dist - rest) / (denom * dist)
+    return d * (wi * lam), d * (wj * lam)
+
+
+@wp.func
+def _constraint_terms(c: int, i: int, j: int, ckind: wp.array(dtype=wp.int32), attached: wp.array(dtype=wp.int32),
+                      w: float, stretch_alpha: float, bend_alpha: float):
+    """Inverse masses (0 when attached to the jaw) and compliance of constraint c between particles i, j."""
+    wi = w
+    wj = w
+    if attached[i] != 0:
+        wi = 0.0
+    if attached[j] != 0:
+        wj = 0.0
+    alpha = stretch_alpha
+    if ckind[c] == 1:
+        alpha = bend_alpha
+    return wi, wj, alpha
+
+
+@wp.func
 def _project(
     p: wp.array(dtype=wp.vec3),
     c: int,
@@ -332,25 +373,13 @@ def _project(
     n: int,
     inv_dt2: float,
 ):
-    """XPBD distance constraint c of env e (one iteration, lambda starting at 0 each substep)."""
+    """Constraint c of env e on the flat position array."""
     i = e * n + ci[c]
     j = e * n + cj[c]
-    wi = w
-    wj = w
-    if attached[i] != 0:
-        wi = 0.0
-    if attached[j] != 0:
-        wj = 0.0
-    alpha = stretch_alpha
-    if ckind[c] == 1:
-        alpha = bend_alpha
-    denom = wi + wj + alpha * inv_dt2
-    d = p[i] - p[j]
-    dist = wp.length(d)
-    if denom > 0.0 and dist > 1.0e-9:
-        lam = (dist - crest[c] * scale) / (denom * dist)
-        p[i] = p[i] - d * (wi * lam)
-        p[j] = p[j] + d * (wj * lam)
+    wi, wj, alpha = _constraint_terms(c, i, j, ckind, attached, w, stretch_alpha, bend_alpha)
+    si, sj = _xpbd_shift(p[i], p[j], wi, wj, alpha, crest[c] * scale, inv_dt2)
+    p[i] = p[i] - si
+    p[j] = p[j] + sj
 
 
 @wp.kernel
@@ -391,6 +420,16 @@ def _constraints(
                      stretch_alpha[e], bend_alpha[e], n, inv_dt2)
 
 
+@wp.func
+def _tethered(pi: wp.vec3, pa: wp.vec3, limit: float):
+    """pi pulled back to within ``limit`` (the rest-surface distance) of the grasped anchor at pa."""
+    d = pi - pa
+    dist = wp.length(d)
+    if dist > limit:
+        return pa + d * (limit / dist)
+    return pi
+
+
 @wp.kernel
 def _tether(
     p: wp.array(dtype=wp.vec3),
@@ -411,12 +450,93 @@ def _tether(
     la = anchor[e]
     if frozen[e] != 0 or la >= n or attached[i] != 0:
         return
-    li = i - e * n
-    d = p[i] - p[e * n + la]
-    dist = wp.length(d)
-    limit = float(geodesic[li, la]) * scale[e]
-    if dist > limit:
-        p[i] = p[e * n + la] + d * (limit / dist)
+    p[i] = _tethered(p[i], p[e * n + la], float(geodesic[i - e * n, la]) * scale[e])
+
+
+def _solve_kernel(n: int):
+    """The predict, constraint-sweep, tether and skin-check passes of one substep fused into one kernel: a thread
+    block per env keeps the env's ``n`` predicted positions in shared memory through the colour-by-colour sweep
+    (one barrier per colour instead of one launch), then writes them to ``p``. The same arithmetic in the same
+    order as the separate kernels, so results are identical; on the CPU a block is one thread (the serial sweep).
+    """
+
+    @wp.kernel(module="unique")
+    def solve(
+        x: wp.array(dtype=wp.vec3),
+        v: wp.array(dtype=wp.vec3),
+        frozen: wp.array(dtype=wp.int32),
+        attached: wp.array(dtype=wp.int32),
+        attach_offset: wp.array(dtype=wp.vec3),
+        tip: wp.array2d(dtype=wp.vec3),
+        k: int,
+        a: float,
+        dt: float,
+        gravity: float,
+        damping: float,
+        max_speed: float,
+        ci: wp.array(dtype=wp.int32),
+        cj: wp.array(dtype=wp.int32),
+        crest: wp.array(dtype=float),
+        ckind: wp.array(dtype=wp.int32),
+        color_first: wp.array(dtype=wp.int32),
+        color_count: wp.array(dtype=wp.int32),
+        scale: wp.array(dtype=float),
+        inv_mass: wp.array(dtype=float),
+        stretch_alpha: wp.array(dtype=float),
+        bend_alpha: wp.array(dtype=float),
+        inv_dt2: float,
+        anchor: wp.array(dtype=wp.int32),
+        geodesic: wp.array2d(dtype=wp.float16),
+        x_build: wp.array(dtype=wp.vec3),
+        half_skin: float,
+        parity: int,
+        check: int,
+        stale: wp.array2d(dtype=wp.int32),
+        p: wp.array(dtype=wp.vec3),
+    ):
+        e, lane = wp.tid()
+        bd = wp.block_dim()
+        base = e * n
+        if check != 0 and lane == 0:
+            stale[1 - parity, e] = 0  # see _skin_check
+        if frozen[e] != 0:  # the same for the whole block, so no thread misses a barrier below
+            for li in range(lane, n, bd):
+                p[base + li] = x[base + li]
+            return
+        q = wp.tile_zeros(shape=n, dtype=wp.vec3, storage="shared")
+        held = _lerp_tip(tip, e, k, a)
+        for li in range(lane, n, bd):
+            i = base + li
+            if attached[i] != 0:
+                q[li] = held + attach_offset[i]
+            else:
+                q[li] = _predicted(x[i], v[i], dt, gravity, damping, max_speed)
+        wp.tile_scatter_masked(q, 0, wp.vec3(0.0), False)  # a barrier: writes nothing
+        s_e = scale[e]
+        w = inv_mass[e]
+        sa = stretch_alpha[e]
+        ba = bend_alpha[e]
+        for col in range(color_first.shape[0]):
+            for c in range(color_first[col] + lane, color_first[col] + color_count[col], bd):
+                li = ci[c]
+                lj = cj[c]
+                wi, wj, alpha = _constraint_terms(c, base + li, base + lj, ckind, attached, w, sa, ba)
+                si, sj = _xpbd_shift(q[li], q[lj], wi, wj, alpha, crest[c] * s_e, inv_dt2)
+                q[li] = q[li] - si
+                q[lj] = q[lj] + sj
+            wp.tile_scatter_masked(q, 0, wp.vec3(0.0), False)
+        la = anchor[e]
+        for li in range(lane, n, bd):
+            i = base + li
+            pi = q[li]
+            if la < n and attached[i] == 0:
+                pi = _tethered(pi, q[la], float(geodesic[li, la]) * s_e)
+            p[i] = pi
+            if check != 0:
+                if wp.length(pi - x_build[i]) > half_skin * s_e:
+                    stale[parity, e] = 1
+
+    return solve
 
 
 @wp.kernel
@@ -684,6 +804,12 @@ class ClothSolver:
         z = rest_positions[:, 2]
         self.layer_dz = float(0.75 * (z.max() - z.min())) if z.max() - z.min() > 1e-9 else 1.0e9
         cons, self.colors = color_constraints(springs)
+        self.color_first = wp.array([f for f, _ in self.colors], dtype=wp.int32, device=dev)
+        self.color_count = wp.array([c for _, c in self.colors], dtype=wp.int32, device=dev)
+        # Fused substeps keep an env's positions in one block's shared memory (12 bytes a particle).
+        fits = dev.is_cpu or 12 * self.n <= FUSED_MAX_SHARED_BYTES
+        self.fused = cfg.solver == "fused" or (cfg.solver == "auto" and fits)
+        self._solve = _solve_kernel(self.n) if self.fused else None
         self.ci = wp.array(cons[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
         self.cj = wp.array(cons[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
         self.ckind = wp.array(cons[:, 2].astype(np.int32), dtype=wp.int32, device=dev)
@@ -746,9 +872,11 @@ class ClothSolver:
                           **rec)
         return check, (clear, count), (scatter, build)
 
-    def _run_skin(self, cmds: tuple, parity: int) -> None:
+    def _run_skin(self, cmds: tuple, parity: int, checked: bool = False) -> None:
+        """Rebuild stale envs' lists; ``checked``: the staleness flags were already set (by the fused solve)."""
         check, before_scan, after_scan = cmds
-        check.launch()
+        if not checked:
+            check.launch()
         # On the CPU kernels run synchronously, so reading the flags costs nothing and skips the rebuild launches
         # (each costs a few us even when every thread exits at once). GPUs never wait: stale envs rebuild on the
         # device and the others' threads return early.
@@ -798,18 +926,28 @@ class ClothSolver:
         rec = dict(device=dev, record_cmd=True)
         grasp = wp.launch(_grasp, dim=m, inputs=[x, hold, tip, gap, attach_index, frozen, self.grasp_half, n, 0],
                           outputs=[self.attached, self.attach_offset, grasped, self.anchor], **rec)
-        tether = wp.launch(_tether, dim=m, inputs=[self.p, self.anchor, self.attached, frozen, self.geodesic,
-                                                   pr["scale"], n], **rec)
-        predict = wp.launch(_predict, dim=m, inputs=[x, v, frozen, self.attached, self.attach_offset, tip, n, 0, 0.0,
-                                                     sub_dt, cfg.gravity, cfg.damping, cfg.max_speed],
-                            outputs=[self.p], **rec)
-        cons_args = [self.p, self.ci, self.cj, self.crest, self.ckind, self.attached, frozen, pr["scale"],
-                     pr["inv_mass"], pr["stretch_alpha"], pr["bend_alpha"], n, inv_dt2]
-        if dev.is_cpu:
-            constraints = [wp.launch(_constraints, dim=num_envs, inputs=cons_args + [1, 0, 0], **rec)]
+        if self.fused:
+            threads = 1 if dev.is_cpu else cfg.solver_threads
+            solve = wp.launch(self._solve, dim=(num_envs, threads), block_dim=threads, inputs=[
+                x, v, frozen, self.attached, self.attach_offset, tip, 0, 0.0, sub_dt, cfg.gravity, cfg.damping,
+                cfg.max_speed, self.ci, self.cj, self.crest, self.ckind, self.color_first, self.color_count,
+                pr["scale"], pr["inv_mass"], pr["stretch_alpha"], pr["bend_alpha"], inv_dt2, self.anchor,
+                self.geodesic, self.x_build, 0.5 * self.skin, 0, 0, self.stale], outputs=[self.p], **rec)
+            passes = [solve]  # the skin check runs inside it
         else:
-            constraints = [wp.launch(_constraints, dim=num_envs * count, inputs=cons_args + [0, first, count], **rec)
-                           for first, count in self.colors]
+            predict = wp.launch(_predict, dim=m, inputs=[x, v, frozen, self.attached, self.attach_offset, tip, n, 0,
+                                                         0.0, sub_dt, cfg.gravity, cfg.damping, cfg.max_speed],
+                                outputs=[self.p], **rec)
+            cons_args = [self.p, self.ci, self.cj, self.crest, self.ckind, self.attached, frozen, pr["scale"],
+                         pr["inv_mass"], pr["stretch_alpha"], pr["bend_alpha"], n, inv_dt2]
+            if dev.is_cpu:
+                constraints = [wp.launch(_constraints, dim=num_envs, inputs=cons_args + [1, 0, 0], **rec)]
+            else:
+                constraints = [wp.launch(_constraints, dim=num_envs * count, inputs=cons_args + [0, first, count],
+                                         **rec) for first, count in self.colors]
+            tether = wp.launch(_tether, dim=m, inputs=[self.p, self.anchor, self.attached, frozen, self.geodesic,
+                                                       pr["scale"], n], **rec)
+            passes = [predict, *constraints, tether]
         use_grid = cfg.self_collision
         if use_grid:
             self.stale.fill_(1)  # positions changed since the last call: every env rebuilds its list first
@@ -835,16 +973,17 @@ class ClothSolver:
                 grasp.launch()
             for s in range(cfg.substeps):
                 a = float(s + 1) / cfg.substeps if k < traj_len else 1.0
-                for cmd in (predict, collide):
+                grid_now = use_grid and s % cfg.self_collision_every == 0
+                for cmd in (passes[0], collide):
                     cmd.set_param_by_name("k", kk)
                     cmd.set_param_by_name("a", a)
-                predict.launch()
-                for cmd in constraints:
+                if self.fused:
+                    solve.set_param_by_name("parity", checks % 2)
+                    solve.set_param_by_name("check", int(grid_now))
+                for cmd in passes:
                     cmd.launch()
-                tether.launch()
-                grid_now = use_grid and s % cfg.self_collision_every == 0
                 if grid_now:
-                    self._run_skin(skin[checks % 2], checks % 2)
+                    self._run_skin(skin[checks % 2], checks % 2, checked=self.fused)
                     checks += 1
                 collide.set_param_by_name("self_collision", int(grid_now))
                 collide.launch()

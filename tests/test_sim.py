@@ -260,6 +260,29 @@ def test_coloured_launches_equal_the_serial_sweep():
     assert not np.array_equal(serial.numpy(), start)
 
 
+def test_fused_solve_equals_the_split_launches():
+    """The fused substep kernel (predict, sweep, tether, skin check in one launch) changes no bit of the result:
+    a crumpled reset and two pick-and-places of a batch, with grasps, self-collision and list rebuilds."""
+    def run(solver):
+        env = simcloth.make_env("towel", num_envs=2, garment_params={"resolution": 12}, cloth={"solver": solver})
+        assert env.solver.fused == (solver == "fused")
+        s = env.reset(jax.random.key(3))
+        for k in range(2):
+            s = env.step(s, jax.random.uniform(jax.random.key(k), (2, 4), minval=-0.4, maxval=0.4))
+        return s, env.solver.skin_stats()["rebuilds"]
+
+    fused, rebuilds = run("fused")
+    split, _ = run("split")
+    np.testing.assert_array_equal(np.asarray(fused.x), np.asarray(split.x))
+    np.testing.assert_array_equal(np.asarray(fused.v), np.asarray(split.v))
+    assert np.all(rebuilds > 1) and np.any(np.asarray(fused.info["grasped"]) > 0)
+
+
+def test_bad_solver_name_is_refused():
+    with pytest.raises(ValueError, match="solver"):
+        ClothConfig(solver="tiles")
+
+
 def _folded_state(mesh, h, seed=0):
     """A towel folded onto itself with its layers 0.8 contact distances apart, jittered: many cloth contacts."""
     rng = np.random.default_rng(seed)
