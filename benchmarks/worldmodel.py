@@ -45,7 +45,7 @@ def _block(tree):
     jax.tree.map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x, tree)
 
 
-def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, overrides):
+def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, overrides, profile=None):
     cfg = load_config(CONFIGS / f"{name}.yaml", [f"data.batch={batch}", f"data.seq_len={seq}", *overrides])
     mesh = parallel.make_mesh()
     graphdef, tx, state = init_state(cfg)
@@ -62,6 +62,11 @@ def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, ov
         state, m = sampled(state, dev, step_key(0, i))
     _block((state.params, m))
     dt = time.perf_counter() - t0
+    if profile:  # two more updates under XLA's profiler (a Perfetto trace: per-op device time)
+        with jax.profiler.trace(f"{profile}/train-{name}", create_perfetto_trace=True):
+            for i in range(steps + 1, steps + 3):
+                state, m = sampled(state, dev, step_key(0, i))
+            _block((state.params, m))
     return {"bench": "train", "model": name, "device": _device(), "batch": batch, "seq_len": seq,
             "updates_per_s": steps / dt, "s_per_update": dt / steps, "compile_s": compile_s,
             "peak_device_bytes": _peak_bytes(), "loss": float(m["loss"]), "finite": bool(m["finite"])}
@@ -114,10 +119,12 @@ def main(argv=None):
     p.add_argument("--observed", type=int, default=10)
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--no-uncached", action="store_true")
+    p.add_argument("--profile", metavar="DIR", help="also trace two training updates into DIR (jax.profiler)")
     args = p.parse_args(argv)
     for name in args.models:
         if not args.imagine_only:
-            print(json.dumps(bench_train(name, args.steps, args.batch, args.seq, args.episodes, args.set)),
+            print(json.dumps(bench_train(name, args.steps, args.batch, args.seq, args.episodes, args.set,
+                                         args.profile)),
                   flush=True)
         if not args.train_only:
             for rec in bench_imagine(name, args.candidates, args.horizon, args.observed, args.repeats,
