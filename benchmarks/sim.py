@@ -48,7 +48,20 @@ def actions_on_cloth(env, state, key):
     return jnp.clip(jnp.concatenate([pick, place], -1), -0.69, 0.69)
 
 
-def bench(name: str, num_envs: int, self_collision: bool, repeats: int, render_size: int, cloth: dict) -> dict:
+def kernel_times(env, state, key) -> dict:
+    """GPU time per Warp kernel (ms, summed over launches) of one more step, from Warp's CUDA activity timing."""
+    import warp as wp
+
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    jax.block_until_ready(env.step(state, actions_on_cloth(env, state, key)).x)
+    total = {}
+    for r in wp.timing_end():
+        total[r.name] = total.get(r.name, 0.0) + r.elapsed
+    return {k: round(v, 2) for k, v in sorted(total.items(), key=lambda kv: -kv[1])[:15]}
+
+
+def bench(name: str, num_envs: int, self_collision: bool, repeats: int, render_size: int, cloth: dict,
+          timing: bool = False) -> dict:
     kind, params = GARMENTS[name]
     env = simcloth.make_env(kind, num_envs=num_envs, garment_params=params,
                             cloth={"self_collision": self_collision, **cloth})
@@ -77,6 +90,7 @@ def bench(name: str, num_envs: int, self_collision: bool, repeats: int, render_s
         jax.block_until_ready(render(state))
         render_times.append(time.perf_counter() - t)
     step = statistics.median(step_times)
+    extra = {"kernel_ms": kernel_times(env, state, jax.random.fold_in(key, repeats + 1))} if timing else {}
     return {
         "bench": "sim",
         "device": device_name(),
@@ -95,6 +109,7 @@ def bench(name: str, num_envs: int, self_collision: bool, repeats: int, render_s
         "reset_s": reset_s,
         "first_step_s": warmup_s,
         "repeats": repeats,
+        **extra,
     }
 
 
@@ -107,12 +122,14 @@ def main(argv=None):
     p.add_argument("--render-size", type=int, default=64)
     p.add_argument("--cloth", nargs="*", default=[], metavar="KEY=VALUE",
                    help="ClothConfig overrides, e.g. substeps=12 self_collision_every=2")
+    p.add_argument("--kernel-timing", action="store_true", help="add GPU ms per Warp kernel of one more step")
     args = p.parse_args(argv)
     cloth = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.cloth)}
     for g in args.garments:
         for sc in args.self_collision:
             for e in args.envs:
-                print(json.dumps(bench(g, e, sc == "on", args.repeats, args.render_size, cloth)), flush=True)
+                print(json.dumps(bench(g, e, sc == "on", args.repeats, args.render_size, cloth,
+                                       args.kernel_timing)), flush=True)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,6 @@ sim() {  # extra label, then benchmarks/sim.py arguments
     | grep '^{' | sed "s/}$/, \"variant\": \"$label\"}/" | tee -a "$OUT/sim.jsonl"
 }
 for t in ${THREADS:-256 128}; do
-  sim "fused-$t" --envs ${ENVS:-1024} --repeats 2 --cloth solver=fused solver_threads=$t
+  sim "fused-$t" --envs ${ENVS:-1024} --repeats 2 --kernel-timing --cloth solver=fused solver_threads=$t
 done
-sim split --envs ${ENVS:-1024} --repeats 1 --cloth solver=split
+sim split --envs ${ENVS:-1024} --repeats 1 --kernel-timing --cloth solver=split
