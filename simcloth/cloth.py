@@ -53,7 +53,7 @@ class ClothConfig:
     self_collision_every: int = 1  # resolve cloth-cloth contacts every N-th substep (N > 1 trades accuracy for speed)
     self_collision_skin: float = 0.75  # neighbour-list margin in contact distances; lists rebuilt after a skin/2 move
     self_collision_neighbors: int = 64  # neighbour-list capacity per particle (overflow is counted: skin_stats)
-    solver: str = "auto"  # "fused": predict + constraints + tether in one launch per substep; "split": a launch each
+    solver: str = "auto"  # "fused": a substep in two launches, a block per env (see _solve_kernel); "split": a launch a pass
     solver_threads: int = 256  # threads per env (one block) of the fused solve on a GPU
     separation_speed: float = 1.0  # m/s: cap on how fast contacts (cloth-cloth, fingers) push particles out
     mass_per_area: float = 3.125  # kg/m^2 -> a 0.4 m towel weighs 0.5 kg as in the benchmark
@@ -539,12 +539,12 @@ def _solve_kernel(n: int):
     return solve
 
 
-@wp.kernel
-def _collide(
+@wp.func
+def _contact(
+    i: int,
+    e: int,
     x: wp.array(dtype=wp.vec3),
     p: wp.array(dtype=wp.vec3),
-    attached: wp.array(dtype=wp.int32),
-    frozen: wp.array(dtype=wp.int32),
     scale: wp.array(dtype=float),
     table_mu: wp.array(dtype=float),
     self_mu: wp.array(dtype=float),
@@ -555,26 +555,16 @@ def _collide(
     nbr: wp.array2d(dtype=wp.int32),
     nbr_count: wp.array(dtype=wp.int32),
     self_collision: int,
-    n: int,
     k: int,
     a: float,
     thickness: float,
     max_push: float,
-    p_out: wp.array(dtype=wp.vec3),
-    contacts: wp.array(dtype=wp.int32),
 ):
-    """Jacobi pass over contacts: cloth-cloth (neighbour list), gripper fingers (one-way), table with friction.
-
-    ``contacts[i]`` gets particle i's number of cloth-cloth contacts on substeps that resolve them.
-    """
-    i = wp.tid()
-    e = i // n
-    if frozen[e] != 0 or attached[i] != 0:
-        p_out[i] = p[i]
-        contacts[i] = 0
-        return
+    """Free particle i's position after its contacts: cloth-cloth (neighbour list), gripper fingers (one-way),
+    table with friction; and its number of cloth-cloth contacts (0 on substeps that do not resolve them)."""
     pi = p[i]
     s_e = scale[e]
+    touching = int(0)
     h = thickness * s_e
     if self_collision != 0:
         push = wp.vec3(0.0)
@@ -596,7 +586,7 @@ def _collide(
                 if tl > 1.0e-12:
                     push = push - tang * (0.5 * wp.min(1.0, self_mu[e] * pen / tl))
                 ncontact += 1.0
-        contacts[i] = int(ncontact)
+        touching = int(ncontact)
         if ncontact > 0.0:
             # Average over contacts and cap the separation per substep: resolving a deep overlap at once would
             # turn into a velocity of pen / dt and launch the cloth.
@@ -639,7 +629,97 @@ def _collide(
         elif tl > 1.0e-12:
             f = 1.0 - mu * pen / tl
             pi = wp.vec3(x[i][0] + dx * f, x[i][1] + dy * f, floor)
+    return pi, touching
+
+
+@wp.kernel
+def _collide(
+    x: wp.array(dtype=wp.vec3),
+    p: wp.array(dtype=wp.vec3),
+    attached: wp.array(dtype=wp.int32),
+    frozen: wp.array(dtype=wp.int32),
+    scale: wp.array(dtype=float),
+    table_mu: wp.array(dtype=float),
+    self_mu: wp.array(dtype=float),
+    fingers_on: wp.array(dtype=wp.int32),
+    tip: wp.array2d(dtype=wp.vec3),
+    gap: wp.array2d(dtype=float),
+    finger_half: wp.vec3,
+    nbr: wp.array2d(dtype=wp.int32),
+    nbr_count: wp.array(dtype=wp.int32),
+    self_collision: int,
+    n: int,
+    k: int,
+    a: float,
+    thickness: float,
+    max_push: float,
+    p_out: wp.array(dtype=wp.vec3),
+    contacts: wp.array(dtype=wp.int32),
+):
+    """Jacobi pass over contacts (see _contact); ``contacts[i]`` gets particle i's cloth-cloth contacts."""
+    i = wp.tid()
+    e = i // n
+    if frozen[e] != 0 or attached[i] != 0:
+        p_out[i] = p[i]
+        contacts[i] = 0
+        return
+    pi, touching = _contact(i, e, x, p, scale, table_mu, self_mu, fingers_on, tip, gap, finger_half, nbr, nbr_count,
+                            self_collision, k, a, thickness, max_push)
     p_out[i] = pi
+    contacts[i] = touching
+
+
+def _contact_kernel(n: int):
+    """Collide and update of one substep fused, a thread block per env: every particle's contact-resolved
+    position goes to shared memory, and only after a block barrier (all reads of the old positions done) are the
+    positions and velocities written. Same arithmetic as _collide then _update (no contact counts are kept)."""
+
+    @wp.kernel(module="unique")
+    def contact(
+        x: wp.array(dtype=wp.vec3),
+        p: wp.array(dtype=wp.vec3),
+        attached: wp.array(dtype=wp.int32),
+        frozen: wp.array(dtype=wp.int32),
+        scale: wp.array(dtype=float),
+        table_mu: wp.array(dtype=float),
+        self_mu: wp.array(dtype=float),
+        fingers_on: wp.array(dtype=wp.int32),
+        tip: wp.array2d(dtype=wp.vec3),
+        gap: wp.array2d(dtype=float),
+        finger_half: wp.vec3,
+        nbr: wp.array2d(dtype=wp.int32),
+        nbr_count: wp.array(dtype=wp.int32),
+        self_collision: int,
+        k: int,
+        a: float,
+        thickness: float,
+        max_push: float,
+        inv_dt: float,
+        v: wp.array(dtype=wp.vec3),
+    ):
+        e, lane = wp.tid()
+        bd = wp.block_dim()
+        base = e * n
+        if frozen[e] != 0:  # the same for the whole block
+            for li in range(lane, n, bd):
+                v[base + li] = wp.vec3(0.0)
+            return
+        q = wp.tile_zeros(shape=n, dtype=wp.vec3, storage="shared")
+        for li in range(lane, n, bd):
+            i = base + li
+            if attached[i] != 0:
+                q[li] = p[i]
+            else:
+                pi, touching = _contact(i, e, x, p, scale, table_mu, self_mu, fingers_on, tip, gap, finger_half, nbr,
+                                        nbr_count, self_collision, k, a, thickness, max_push)
+                q[li] = pi
+        wp.tile_scatter_masked(q, 0, wp.vec3(0.0), False)  # a barrier: writes nothing
+        for li in range(lane, n, bd):
+            i = base + li
+            v[i] = (q[li] - x[i]) * inv_dt
+            x[i] = q[li]
+
+    return contact
 
 
 @wp.kernel
@@ -810,6 +890,7 @@ class ClothSolver:
         fits = dev.is_cpu or 12 * self.n <= FUSED_MAX_SHARED_BYTES
         self.fused = cfg.solver == "fused" or (cfg.solver == "auto" and fits)
         self._solve = _solve_kernel(self.n) if self.fused else None
+        self._contact = _contact_kernel(self.n) if self.fused else None
         self.ci = wp.array(cons[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
         self.cj = wp.array(cons[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
         self.ckind = wp.array(cons[:, 2].astype(np.int32), dtype=wp.int32, device=dev)
@@ -933,7 +1014,7 @@ class ClothSolver:
                 cfg.max_speed, self.ci, self.cj, self.crest, self.ckind, self.color_first, self.color_count,
                 pr["scale"], pr["inv_mass"], pr["stretch_alpha"], pr["bend_alpha"], inv_dt2, self.anchor,
                 self.geodesic, self.x_build, 0.5 * self.skin, 0, 0, self.stale], outputs=[self.p], **rec)
-            passes = [solve]  # the skin check runs inside it
+            solve_passes = [solve]  # the skin check runs inside it
         else:
             predict = wp.launch(_predict, dim=m, inputs=[x, v, frozen, self.attached, self.attach_offset, tip, n, 0,
                                                          0.0, sub_dt, cfg.gravity, cfg.damping, cfg.max_speed],
@@ -947,17 +1028,24 @@ class ClothSolver:
                                          **rec) for first, count in self.colors]
             tether = wp.launch(_tether, dim=m, inputs=[self.p, self.anchor, self.attached, frozen, self.geodesic,
                                                        pr["scale"], n], **rec)
-            passes = [predict, *constraints, tether]
+            solve_passes = [predict, *constraints, tether]
         use_grid = cfg.self_collision
         if use_grid:
             self.stale.fill_(1)  # positions changed since the last call: every env rebuilds its list first
             skin = [self._skin_launches(self.p, frozen, pr["scale"], parity, rec) for parity in (0, 1)]
-        collide = wp.launch(_collide, dim=m, inputs=[x, self.p, self.attached, frozen,
-                                                     pr["scale"], pr["table_mu"], pr["self_mu"], fingers_on, tip, gap,
-                                                     self.finger_half, self.nbr, self.nbr_count,
-                                                     int(use_grid), n, 0, 0.0, h, cfg.separation_speed * sub_dt],
-                            outputs=[self.p2, self.contacts], **rec)
-        update = wp.launch(_update, dim=m, inputs=[x, self.p2, frozen, n, 1.0 / sub_dt], outputs=[v], **rec)
+        contact_args = [pr["scale"], pr["table_mu"], pr["self_mu"], fingers_on, tip, gap, self.finger_half, self.nbr,
+                        self.nbr_count, int(use_grid)]
+        push = cfg.separation_speed * sub_dt
+        if self.fused:
+            collide = wp.launch(self._contact, dim=(num_envs, threads), block_dim=threads,
+                                inputs=[x, self.p, self.attached, frozen, *contact_args, 0, 0.0, h, push, 1.0 / sub_dt],
+                                outputs=[v], **rec)
+            contact_passes = [collide]
+        else:
+            collide = wp.launch(_collide, dim=m, inputs=[x, self.p, self.attached, frozen, *contact_args, n, 0, 0.0, h,
+                                                         push], outputs=[self.p2, self.contacts], **rec)
+            update = wp.launch(_update, dim=m, inputs=[x, self.p2, frozen, n, 1.0 / sub_dt], outputs=[v], **rec)
+            contact_passes = [collide, update]
         w = cfg.settle_window
         motion = wp.launch(_motion, dim=m, inputs=[x, active, 0, w, frozen, self.since, n, 1.0 / (w * self.control_dt)],
                            outputs=[self.x_start, self.max_speed_env], **rec)
@@ -974,20 +1062,20 @@ class ClothSolver:
             for s in range(cfg.substeps):
                 a = float(s + 1) / cfg.substeps if k < traj_len else 1.0
                 grid_now = use_grid and s % cfg.self_collision_every == 0
-                for cmd in (passes[0], collide):
+                for cmd in (solve_passes[0], collide):
                     cmd.set_param_by_name("k", kk)
                     cmd.set_param_by_name("a", a)
                 if self.fused:
                     solve.set_param_by_name("parity", checks % 2)
                     solve.set_param_by_name("check", int(grid_now))
-                for cmd in passes:
+                for cmd in solve_passes:
                     cmd.launch()
                 if grid_now:
                     self._run_skin(skin[checks % 2], checks % 2, checked=self.fused)
                     checks += 1
                 collide.set_param_by_name("self_collision", int(grid_now))
-                collide.launch()
-                update.launch()
+                for cmd in contact_passes:
+                    cmd.launch()
             motion.set_param_by_name("k", k)
             motion.launch()
             settle.set_param_by_name("k", k)
