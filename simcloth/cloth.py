@@ -450,7 +450,7 @@ def _tether(
     la = anchor[e]
     if frozen[e] != 0 or la >= n or attached[i] != 0:
         return
-    p[i] = _tethered(p[i], p[e * n + la], float(geodesic[i - e * n, la]) * scale[e])
+    p[i] = _tethered(p[i], p[e * n + la], float(geodesic[la, i - e * n]) * scale[e])
 
 
 def _solve_kernel(n: int):
@@ -530,7 +530,7 @@ def _solve_kernel(n: int):
             i = base + li
             pi = q[li]
             if la < n and attached[i] == 0:
-                pi = _tethered(pi, q[la], float(geodesic[li, la]) * s_e)
+                pi = _tethered(pi, q[la], float(geodesic[la, li]) * s_e)
             p[i] = pi
             if check != 0:
                 if wp.length(pi - x_build[i]) > half_skin * s_e:
@@ -905,7 +905,9 @@ class ClothSolver:
         self.calm = wp.zeros(num_envs, dtype=wp.int32, device=dev)
         self.since = wp.zeros(num_envs, dtype=wp.int32, device=dev)
         self.anchor = wp.zeros(num_envs, dtype=wp.int32, device=dev)
-        self.geodesic = wp.array(geodesic.astype(np.float16), dtype=wp.float16, device=dev)
+        # Symmetric, so the tether reads the anchor's row: neighbouring threads read neighbouring entries.
+        geodesic = np.minimum(geodesic, geodesic.T).astype(np.float16)
+        self.geodesic = wp.array(geodesic, dtype=wp.float16, device=dev)
         # Self-collision neighbour (Verlet) lists, built from a per-env hash of cells of size h + skin: a table of
         # a power of two >= 2N buckets per env, filled by a counting sort. Buffers are 1 long when unused.
         self.table = 1 << max(6, int(np.ceil(np.log2(4 * self.n))))
