@@ -237,6 +237,61 @@ def _grid_scatter(
         items[start[key[i]] + slot[i]] = i
 
 
+SCAN_CHUNK = 1024  # buckets per tile of the fused bucket scan (8 kB of shared memory: the tile and its scan)
+
+
+def _grid_kernel(n: int, table: int):
+    """Counting sort of a stale env's particles into its ``table`` buckets in one launch, a thread block per env:
+    clear, count, exclusive scan (in tiles of SCAN_CHUNK buckets) and scatter, with block barriers between them.
+    Envs that are not stale return at once, so the cost follows the rebuilds, not the batch (the split form
+    clears and scans every env's table on every contact substep). Writes what _grid_clear .. _grid_scatter do."""
+    chunk = min(SCAN_CHUNK, table)  # both powers of two
+
+    @wp.kernel(module="unique")
+    def grid(
+        p: wp.array(dtype=wp.vec3),
+        stale: wp.array2d(dtype=wp.int32),
+        parity: int,
+        scale: wp.array(dtype=float),
+        inv_cell: float,
+        cell: wp.array(dtype=wp.vec3i),
+        key: wp.array(dtype=wp.int32),
+        slot: wp.array(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        start: wp.array(dtype=wp.int32),
+        items: wp.array(dtype=wp.int32),
+    ):
+        e, lane = wp.tid()
+        if stale[parity, e] == 0:  # the same for the whole block
+            return
+        bd = wp.block_dim()
+        sync = wp.tile_zeros(shape=1, dtype=wp.int32, storage="shared")  # only for barriers
+        base = e * table
+        for b in range(lane, table, bd):
+            count[base + b] = 0
+        wp.tile_scatter_masked(sync, 0, 0, False)  # barrier: the block's global writes are visible after it
+        for li in range(lane, n, bd):
+            i = e * n + li
+            c = _cell_of(p[i], inv_cell / scale[e])
+            cell[i] = c
+            k = _row_base(e, c[1], c[2], table) + (c[0] & (ROW - 1))
+            key[i] = k
+            slot[i] = wp.atomic_add(count, k, 1)
+        wp.tile_scatter_masked(sync, 0, 0, False)
+        carry = e * n  # items of the envs before this one (each env has n): the global scan's offset
+        for off in range(0, table, chunk):
+            t = wp.tile_load(count, shape=chunk, offset=base + off)
+            wp.tile_store(start, wp.tile_scan_exclusive(t) + wp.tile_full(chunk, carry, dtype=wp.int32),
+                          offset=base + off)
+            carry += wp.tile_sum(t)[0]
+        wp.tile_scatter_masked(sync, 0, 0, False)
+        for li in range(lane, n, bd):
+            i = e * n + li
+            items[start[key[i]] + slot[i]] = i
+
+    return grid
+
+
 @wp.kernel
 def _skin_build(
     p: wp.array(dtype=wp.vec3),
@@ -911,6 +966,7 @@ class ClothSolver:
         # Self-collision neighbour (Verlet) lists, built from a per-env hash of cells of size h + skin: a table of
         # a power of two >= 2N buckets per env, filled by a counting sort. Buffers are 1 long when unused.
         self.table = 1 << max(6, int(np.ceil(np.log2(4 * self.n))))
+        self._grid = _grid_kernel(self.n, self.table) if self.fused and cfg.self_collision else None
         sc = cfg.self_collision
         ms, tb = (m, num_envs * self.table) if sc else (1, 1)
         self.skin = cfg.self_collision_skin * self.thickness
@@ -936,28 +992,37 @@ class ClothSolver:
         return {"rebuilds": self.rebuilds.numpy(), "overflow": self.overflow.numpy(), "peak": self.peak.numpy()}
 
     def _skin_launches(self, p: wp.array, frozen: wp.array, scale: wp.array, parity: int, rec: dict) -> tuple:
-        """Recorded launches ``(check, before_scan, after_scan)``: the staleness check, then the rebuild of stale
-        envs' lists from ``p``, split where the exclusive scan of the bucket counts goes."""
+        """``(check, rebuild)``: the recorded staleness check, and the steps (callables) that rebuild stale envs'
+        lists from ``p``: the counting sort of their particles into buckets, then the lists."""
         n, m, cfg = self.n, self.num_envs * self.n, self.cfg
         reach = (1.0 + cfg.self_collision_skin) * self.thickness
         check = wp.launch(_skin_check, dim=m, inputs=[p, self.x_build, frozen, scale, n, 0.5 * self.skin, parity],
                           outputs=[self.stale], **rec)
-        clear = wp.launch(_grid_clear, dim=self.grid_count.shape[0], inputs=[self.stale, parity, self.table],
-                          outputs=[self.grid_count], **rec)
-        count = wp.launch(_grid_count, dim=m, inputs=[p, self.stale, parity, scale, n, 1.0 / reach, self.table],
-                          outputs=[self.grid_cell, self.grid_key, self.grid_slot, self.grid_count], **rec)
-        scatter = wp.launch(_grid_scatter, dim=m, inputs=[self.stale, parity, n, self.grid_key, self.grid_slot,
-                                                          self.grid_start], outputs=[self.grid_items], **rec)
+        if self.fused:
+            threads = 1 if self.device.is_cpu else cfg.solver_threads
+            sort = [wp.launch(self._grid, dim=(self.num_envs, threads), block_dim=threads,
+                              inputs=[p, self.stale, parity, scale, 1.0 / reach],
+                              outputs=[self.grid_cell, self.grid_key, self.grid_slot, self.grid_count,
+                                       self.grid_start, self.grid_items], **rec).launch]
+        else:
+            clear = wp.launch(_grid_clear, dim=self.grid_count.shape[0], inputs=[self.stale, parity, self.table],
+                              outputs=[self.grid_count], **rec)
+            count = wp.launch(_grid_count, dim=m, inputs=[p, self.stale, parity, scale, n, 1.0 / reach, self.table],
+                              outputs=[self.grid_cell, self.grid_key, self.grid_slot, self.grid_count], **rec)
+            scatter = wp.launch(_grid_scatter, dim=m, inputs=[self.stale, parity, n, self.grid_key, self.grid_slot,
+                                                              self.grid_start], outputs=[self.grid_items], **rec)
+            sort = [clear.launch, count.launch,
+                    lambda: wp.utils.array_scan(self.grid_count, self.grid_start, inclusive=False), scatter.launch]
         build = wp.launch(_skin_build, dim=m, inputs=[p, self.rest_pos, self.stale, parity, scale, self.grid_cell,
                                                       self.grid_items, self.grid_start, self.grid_count, n,
                                                       self.table, self.thickness, reach, self.layer_dz],
                           outputs=[self.x_build, self.nbr, self.nbr_count, self.rebuilds, self.overflow, self.peak],
                           **rec)
-        return check, (clear, count), (scatter, build)
+        return check, [*sort, build.launch]
 
     def _run_skin(self, cmds: tuple, parity: int, checked: bool = False) -> None:
         """Rebuild stale envs' lists; ``checked``: the staleness flags were already set (by the fused solve)."""
-        check, before_scan, after_scan = cmds
+        check, rebuild = cmds
         if not checked:
             check.launch()
         # On the CPU kernels run synchronously, so reading the flags costs nothing and skips the rebuild launches
@@ -965,11 +1030,8 @@ class ClothSolver:
         # device and the others' threads return early.
         if self.device.is_cpu and not self.stale.numpy()[parity].any():
             return
-        for cmd in before_scan:
-            cmd.launch()
-        wp.utils.array_scan(self.grid_count, self.grid_start, inclusive=False)
-        for cmd in after_scan:
-            cmd.launch()
+        for run in rebuild:
+            run()
 
     def simulate(
         self,
