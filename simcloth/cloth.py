@@ -53,7 +53,7 @@ class ClothConfig:
     self_collision_every: int = 1  # resolve cloth-cloth contacts every N-th substep (N > 1 trades accuracy for speed)
     self_collision_skin: float = 0.75  # neighbour-list margin in contact distances; lists rebuilt after a skin/2 move
     self_collision_neighbors: int = 64  # neighbour-list capacity per particle (overflow is counted: skin_stats)
-    solver: str = "auto"  # "fused": a substep in two launches, a block per env (see _solve_kernel); "split": a launch a pass
+    solver: str = "auto"  # "fused": a substep in four launches, a block per env each; "split": a launch per pass
     solver_threads: int = 256  # threads per env (one block) of the fused solve on a GPU
     separation_speed: float = 1.0  # m/s: cap on how fast contacts (cloth-cloth, fingers) push particles out
     mass_per_area: float = 3.125  # kg/m^2 -> a 0.4 m towel weighs 0.5 kg as in the benchmark
