@@ -240,12 +240,11 @@ def _grid_scatter(
 SCAN_CHUNK = 1024  # buckets per tile of the fused bucket scan (8 kB of shared memory: the tile and its scan)
 
 
-def _grid_kernel(n: int, table: int):
-    """Counting sort of a stale env's particles into its ``table`` buckets in one launch, a thread block per env:
-    clear, count, exclusive scan (in tiles of SCAN_CHUNK buckets) and scatter, with block barriers between them.
+def _grid_kernel(chunk: int):
+    """Counting sort of a stale env's n particles into its ``table`` buckets (a multiple of ``chunk``) in one launch, a thread block per env:
+    clear, count, exclusive scan (in tiles of ``chunk`` buckets) and scatter, with block barriers between them.
     Envs that are not stale return at once, so the cost follows the rebuilds, not the batch (the split form
     clears and scans every env's table on every contact substep). Writes what _grid_clear .. _grid_scatter do."""
-    chunk = min(SCAN_CHUNK, table)  # both powers of two
 
     @wp.kernel(module="unique")
     def grid(
@@ -254,6 +253,8 @@ def _grid_kernel(n: int, table: int):
         parity: int,
         scale: wp.array(dtype=float),
         inv_cell: float,
+        n: int,
+        table: int,
         cell: wp.array(dtype=wp.vec3i),
         key: wp.array(dtype=wp.int32),
         slot: wp.array(dtype=wp.int32),
@@ -508,9 +509,15 @@ def _tether(
     p[i] = _tethered(p[i], p[e * n + la], float(geodesic[la, i - e * n]) * scale[e])
 
 
-def _solve_kernel(n: int):
+def _tile_capacity(n: int) -> int:
+    """Shared-memory positions per block for n particles: n rounded up to a multiple of 1,024, so that meshes of
+    similar size share one compiled kernel (a tile's size is a compile-time constant)."""
+    return -(-n // 1024) * 1024
+
+
+def _solve_kernel(cap: int):
     """The predict, constraint-sweep, tether and skin-check passes of one substep fused into one kernel: a thread
-    block per env keeps the env's ``n`` predicted positions in shared memory through the colour-by-colour sweep
+    block per env keeps the env's n <= ``cap`` predicted positions in shared memory through the colour-by-colour sweep
     (one barrier per colour instead of one launch), then writes them to ``p``. The same arithmetic in the same
     order as the separate kernels, so results are identical; on the CPU a block is one thread (the serial sweep).
     """
@@ -547,6 +554,7 @@ def _solve_kernel(n: int):
         parity: int,
         check: int,
         stale: wp.array2d(dtype=wp.int32),
+        n: int,
         p: wp.array(dtype=wp.vec3),
     ):
         e, lane = wp.tid()
@@ -558,7 +566,7 @@ def _solve_kernel(n: int):
             for li in range(lane, n, bd):
                 p[base + li] = x[base + li]
             return
-        q = wp.tile_zeros(shape=n, dtype=wp.vec3, storage="shared")
+        q = wp.tile_zeros(shape=cap, dtype=wp.vec3, storage="shared")
         held = _lerp_tip(tip, e, k, a)
         for li in range(lane, n, bd):
             i = base + li
@@ -724,7 +732,7 @@ def _collide(
     contacts[i] = touching
 
 
-def _contact_kernel(n: int):
+def _contact_kernel(cap: int):
     """Collide and update of one substep fused, a thread block per env: every particle's contact-resolved
     position goes to shared memory, and only after a block barrier (all reads of the old positions done) are the
     positions and velocities written. Same arithmetic as _collide then _update (no contact counts are kept)."""
@@ -750,6 +758,7 @@ def _contact_kernel(n: int):
         thickness: float,
         max_push: float,
         inv_dt: float,
+        n: int,
         v: wp.array(dtype=wp.vec3),
     ):
         e, lane = wp.tid()
@@ -759,7 +768,7 @@ def _contact_kernel(n: int):
             for li in range(lane, n, bd):
                 v[base + li] = wp.vec3(0.0)
             return
-        q = wp.tile_zeros(shape=n, dtype=wp.vec3, storage="shared")
+        q = wp.tile_zeros(shape=cap, dtype=wp.vec3, storage="shared")
         for li in range(lane, n, bd):
             i = base + li
             if attached[i] != 0:
@@ -942,10 +951,11 @@ class ClothSolver:
         self.color_first = wp.array([f for f, _ in self.colors], dtype=wp.int32, device=dev)
         self.color_count = wp.array([c for _, c in self.colors], dtype=wp.int32, device=dev)
         # Fused substeps keep an env's positions in one block's shared memory (12 bytes a particle).
-        fits = dev.is_cpu or 12 * self.n <= FUSED_MAX_SHARED_BYTES
+        cap = _tile_capacity(self.n)
+        fits = dev.is_cpu or 12 * cap <= FUSED_MAX_SHARED_BYTES
         self.fused = cfg.solver == "fused" or (cfg.solver == "auto" and fits)
-        self._solve = _solve_kernel(self.n) if self.fused else None
-        self._contact = _contact_kernel(self.n) if self.fused else None
+        self._solve = _solve_kernel(cap) if self.fused else None
+        self._contact = _contact_kernel(cap) if self.fused else None
         self.ci = wp.array(cons[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
         self.cj = wp.array(cons[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
         self.ckind = wp.array(cons[:, 2].astype(np.int32), dtype=wp.int32, device=dev)
@@ -966,7 +976,7 @@ class ClothSolver:
         # Self-collision neighbour (Verlet) lists, built from a per-env hash of cells of size h + skin: a table of
         # a power of two >= 2N buckets per env, filled by a counting sort. Buffers are 1 long when unused.
         self.table = 1 << max(6, int(np.ceil(np.log2(4 * self.n))))
-        self._grid = _grid_kernel(self.n, self.table) if self.fused and cfg.self_collision else None
+        self._grid = _grid_kernel(min(SCAN_CHUNK, self.table)) if self.fused and cfg.self_collision else None
         sc = cfg.self_collision
         ms, tb = (m, num_envs * self.table) if sc else (1, 1)
         self.skin = cfg.self_collision_skin * self.thickness
@@ -1001,7 +1011,7 @@ class ClothSolver:
         if self.fused:
             threads = 1 if self.device.is_cpu else cfg.solver_threads
             sort = [wp.launch(self._grid, dim=(self.num_envs, threads), block_dim=threads,
-                              inputs=[p, self.stale, parity, scale, 1.0 / reach],
+                              inputs=[p, self.stale, parity, scale, 1.0 / reach, n, self.table],
                               outputs=[self.grid_cell, self.grid_key, self.grid_slot, self.grid_count,
                                        self.grid_start, self.grid_items], **rec).launch]
         else:
@@ -1077,7 +1087,7 @@ class ClothSolver:
                 x, v, frozen, self.attached, self.attach_offset, tip, 0, 0.0, sub_dt, cfg.gravity, cfg.damping,
                 cfg.max_speed, self.ci, self.cj, self.crest, self.ckind, self.color_first, self.color_count,
                 pr["scale"], pr["inv_mass"], pr["stretch_alpha"], pr["bend_alpha"], inv_dt2, self.anchor,
-                self.geodesic, self.x_build, 0.5 * self.skin, 0, 0, self.stale], outputs=[self.p], **rec)
+                self.geodesic, self.x_build, 0.5 * self.skin, 0, 0, self.stale, n], outputs=[self.p], **rec)
             solve_passes = [solve]  # the skin check runs inside it
         else:
             predict = wp.launch(_predict, dim=m, inputs=[x, v, frozen, self.attached, self.attach_offset, tip, n, 0,
@@ -1102,7 +1112,7 @@ class ClothSolver:
         push = cfg.separation_speed * sub_dt
         if self.fused:
             collide = wp.launch(self._contact, dim=(num_envs, threads), block_dim=threads,
-                                inputs=[x, self.p, self.attached, frozen, *contact_args, 0, 0.0, h, push, 1.0 / sub_dt],
+                                inputs=[x, self.p, self.attached, frozen, *contact_args, 0, 0.0, h, push, 1.0 / sub_dt, n],
                                 outputs=[v], **rec)
             contact_passes = [collide]
         else:
