@@ -241,8 +241,9 @@ SCAN_CHUNK = 1024  # buckets per tile of the fused bucket scan (8 kB of shared m
 
 
 def _grid_kernel(chunk: int):
-    """Counting sort of a stale env's n particles into its ``table`` buckets (a multiple of ``chunk``) in one launch, a thread block per env:
-    clear, count, exclusive scan (in tiles of ``chunk`` buckets) and scatter, with block barriers between them.
+    """Counting sort of a stale env's n particles into its ``table`` buckets (a multiple of ``chunk``) in one
+    launch, a thread block per env: clear, count, exclusive scan (in tiles of ``chunk`` buckets) and scatter, with
+    block barriers between them.
     Envs that are not stale return at once, so the cost follows the rebuilds, not the batch (the split form
     clears and scans every env's table on every contact substep). Writes what _grid_clear .. _grid_scatter do."""
 
@@ -954,6 +955,7 @@ class ClothSolver:
         cap = _tile_capacity(self.n)
         fits = dev.is_cpu or 12 * cap <= FUSED_MAX_SHARED_BYTES
         self.fused = cfg.solver == "fused" or (cfg.solver == "auto" and fits)
+        self.block_threads = 1 if dev.is_cpu else cfg.solver_threads  # per env in the fused kernels
         self._solve = _solve_kernel(cap) if self.fused else None
         self._contact = _contact_kernel(cap) if self.fused else None
         self.ci = wp.array(cons[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
@@ -1009,7 +1011,7 @@ class ClothSolver:
         check = wp.launch(_skin_check, dim=m, inputs=[p, self.x_build, frozen, scale, n, 0.5 * self.skin, parity],
                           outputs=[self.stale], **rec)
         if self.fused:
-            threads = 1 if self.device.is_cpu else cfg.solver_threads
+            threads = self.block_threads
             sort = [wp.launch(self._grid, dim=(self.num_envs, threads), block_dim=threads,
                               inputs=[p, self.stale, parity, scale, 1.0 / reach, n, self.table],
                               outputs=[self.grid_cell, self.grid_key, self.grid_slot, self.grid_count,
@@ -1081,8 +1083,8 @@ class ClothSolver:
         rec = dict(device=dev, record_cmd=True)
         grasp = wp.launch(_grasp, dim=m, inputs=[x, hold, tip, gap, attach_index, frozen, self.grasp_half, n, 0],
                           outputs=[self.attached, self.attach_offset, grasped, self.anchor], **rec)
+        threads = self.block_threads
         if self.fused:
-            threads = 1 if dev.is_cpu else cfg.solver_threads
             solve = wp.launch(self._solve, dim=(num_envs, threads), block_dim=threads, inputs=[
                 x, v, frozen, self.attached, self.attach_offset, tip, 0, 0.0, sub_dt, cfg.gravity, cfg.damping,
                 cfg.max_speed, self.ci, self.cj, self.crest, self.ckind, self.color_first, self.color_count,
@@ -1111,9 +1113,8 @@ class ClothSolver:
                         self.nbr_count, int(use_grid)]
         push = cfg.separation_speed * sub_dt
         if self.fused:
-            collide = wp.launch(self._contact, dim=(num_envs, threads), block_dim=threads,
-                                inputs=[x, self.p, self.attached, frozen, *contact_args, 0, 0.0, h, push, 1.0 / sub_dt, n],
-                                outputs=[v], **rec)
+            collide = wp.launch(self._contact, dim=(num_envs, threads), block_dim=threads, outputs=[v], inputs=[
+                x, self.p, self.attached, frozen, *contact_args, 0, 0.0, h, push, 1.0 / sub_dt, n], **rec)
             contact_passes = [collide]
         else:
             collide = wp.launch(_collide, dim=m, inputs=[x, self.p, self.attached, frozen, *contact_args, n, 0, 0.0, h,
