@@ -194,6 +194,27 @@ def _grid_clear(stale: wp.array2d(dtype=wp.int32), parity: int, table: int, coun
         count[b] = 0
 
 
+@wp.func
+def _count_into_bucket(
+    p: wp.array(dtype=wp.vec3),
+    i: int,
+    e: int,
+    scale: wp.array(dtype=float),
+    inv_cell: float,
+    table: int,
+    cell: wp.array(dtype=wp.vec3i),
+    key: wp.array(dtype=wp.int32),
+    slot: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+):
+    """Counting sort, pass 1 for particle i of env e: its cell, bucket and place in the bucket."""
+    c = _cell_of(p[i], inv_cell / scale[e])
+    cell[i] = c
+    k = _row_base(e, c[1], c[2], table) + (c[0] & (ROW - 1))
+    key[i] = k
+    slot[i] = wp.atomic_add(count, k, 1)
+
+
 @wp.kernel
 def _grid_count(
     p: wp.array(dtype=wp.vec3),
@@ -213,11 +234,7 @@ def _grid_count(
     e = i // n
     if stale[parity, e] == 0:
         return
-    c = _cell_of(p[i], inv_cell / scale[e])
-    cell[i] = c
-    k = _row_base(e, c[1], c[2], table) + (c[0] & (ROW - 1))
-    key[i] = k
-    slot[i] = wp.atomic_add(count, k, 1)
+    _count_into_bucket(p, i, e, scale, inv_cell, table, cell, key, slot, count)
 
 
 @wp.kernel
@@ -273,12 +290,7 @@ def _grid_kernel(chunk: int):
             count[base + b] = 0
         wp.tile_scatter_masked(sync, 0, 0, False)  # barrier: the block's global writes are visible after it
         for li in range(lane, n, bd):
-            i = e * n + li
-            c = _cell_of(p[i], inv_cell / scale[e])
-            cell[i] = c
-            k = _row_base(e, c[1], c[2], table) + (c[0] & (ROW - 1))
-            key[i] = k
-            slot[i] = wp.atomic_add(count, k, 1)
+            _count_into_bucket(p, e * n + li, e, scale, inv_cell, table, cell, key, slot, count)
         wp.tile_scatter_masked(sync, 0, 0, False)
         carry = e * n  # items of the envs before this one (each env has n): the global scan's offset
         for off in range(0, table, chunk):
