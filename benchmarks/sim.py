@@ -61,10 +61,10 @@ def kernel_times(env, state, key) -> dict:
 
 
 def bench(name: str, num_envs: int, self_collision: bool, repeats: int, render_size: int, cloth: dict,
-          timing: bool = False) -> dict:
+          timing: bool = False, overrides: dict | None = None) -> dict:
     kind, params = GARMENTS[name]
     env = simcloth.make_env(kind, num_envs=num_envs, garment_params=params,
-                            cloth={"self_collision": self_collision, **cloth})
+                            cloth={"self_collision": self_collision, **cloth}, **(overrides or {}))
     key = jax.random.key(0)
     t = time.perf_counter()
     state = env.reset(key)
@@ -109,6 +109,7 @@ def bench(name: str, num_envs: int, self_collision: bool, repeats: int, render_s
         "reset_s": reset_s,
         "first_step_s": warmup_s,
         "repeats": repeats,
+        "overrides": {**{f"cloth.{k}": v for k, v in cloth.items()}, **(overrides or {})},
         **extra,
     }
 
@@ -122,14 +123,17 @@ def main(argv=None):
     p.add_argument("--render-size", type=int, default=64)
     p.add_argument("--cloth", nargs="*", default=[], metavar="KEY=VALUE",
                    help="ClothConfig overrides, e.g. substeps=12 self_collision_every=2")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="EnvConfig overrides, dotted for sections, e.g. approach_margin=1.0 gripper.close_steps=3")
     p.add_argument("--kernel-timing", action="store_true", help="add GPU ms per Warp kernel of one more step")
     args = p.parse_args(argv)
     cloth = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.cloth)}
+    overrides = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
     for g in args.garments:
         for sc in args.self_collision:
             for e in args.envs:
                 print(json.dumps(bench(g, e, sc == "on", args.repeats, args.render_size, cloth,
-                                       args.kernel_timing)), flush=True)
+                                       args.kernel_timing, overrides)), flush=True)
 
 
 if __name__ == "__main__":

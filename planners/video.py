@@ -23,13 +23,15 @@ def _panel(img: np.ndarray, size: int, text: str) -> np.ndarray:
     return video.caption(cv2.resize(img, (size, size), interpolation=cv2.INTER_NEAREST), text)
 
 
-def episode_frames(cfg: EvalConfig, set_index: int, evalset: dict, rec: dict, episode: int, label: str,
+def episode_frames(cfg: EvalConfig, envs: tuple, evalset: dict, rec: dict, episode: int, label: str,
                    log=print) -> np.ndarray:
-    """(F, size, size or 2·size, 3) uint8 frames of one recorded episode."""
+    """(F, size, size or 2·size, 3) uint8 frames of one recorded episode.
+
+    ``envs``: the eval set's env with one env per episode (a batch of another size may round differently) and
+    one with a single env, which renders the episode (rendering is a pure function of the pose).
+    """
     v = cfg.video
-    n = len(evalset["keys"])
-    env = env_for(cfg, set_index, n)  # the eval's batch: a batch of another size may round differently
-    view = env_for(cfg, set_index, 1)  # renders the one episode (rendering is a pure function of the pose)
+    env, view = envs
     state = env.reset(set_keys(evalset))
     actions, nc = rec["actions"], rec["nc"][episode]
     imagined = rec.get("imagined")
@@ -79,7 +81,7 @@ def render_videos(cfg: EvalConfig, out, agents: list[str], episodes=None, set_na
         raise ValueError(f"eval set {set_name!r} is not in the config (sets: {', '.join(names)})")
     si = names.index(set_name)
     evalset = json.loads((out / f"evalset-{set_name}.json").read_text())
-    files = []
+    files, envs = [], None
     for name in agents:
         path = out / "records" / set_name / f"{name}.npz"
         if not path.exists():
@@ -91,7 +93,8 @@ def render_videos(cfg: EvalConfig, out, agents: list[str], episodes=None, set_na
                 raise ValueError(f"episode {ep} is not in set {set_name!r} (0..{len(rec['nc']) - 1})")
             mp4 = out / "videos" / f"{name}-{set_name}-ep{ep}.mp4"
             if not (reuse and mp4.exists() and mp4.stat().st_mtime >= path.stat().st_mtime):
-                frames = episode_frames(cfg, si, evalset, rec, ep, name, log=log)
+                envs = envs or (env_for(cfg, si, len(evalset["keys"])), env_for(cfg, si, 1))  # built once: compiles
+                frames = episode_frames(cfg, envs, evalset, rec, ep, name, log=log)
                 video.write_mp4(mp4, frames, fps=cfg.video.fps)
             files.append(mp4)
     return files

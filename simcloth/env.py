@@ -80,6 +80,10 @@ class EnvConfig:
     obs_supersample: int = 2  # colour rays per pixel side for observations (depth/mask use the centre ray)
     coverage_resolution: int = 400  # cells per side of the top-down metric raster ...
     coverage_half_extent: float = 0.8  # ... over this half-width of the table (m): 4 mm cells by default
+    # The cloth is simulated from the approach's last control step that ends with the jaw's tip more than this
+    # (m) above the cloth's top particle plus its collision distance: before that the jaw cannot touch it.
+    # Set it >= the gripper's approach_height to simulate the whole approach.
+    approach_margin: float = 0.01
     camera: CameraConfig = CameraConfig()
     cloth: ClothConfig = ClothConfig()
     gripper: GripperConfig = GripperConfig()
@@ -94,6 +98,7 @@ class EnvConfig:
         check(self.obs_supersample >= 1, "obs_supersample", "must be >= 1")
         check(self.coverage_resolution >= 16, "coverage_resolution", "must be >= 16")
         check(self.coverage_half_extent > 0, "coverage_half_extent", "must be > 0")
+        check(self.approach_margin >= 0, "approach_margin", "must be >= 0")
 
 
 def env_config(garment: str = "towel", num_envs: int = 1, init: str = "crumpled", **overrides) -> EnvConfig:
@@ -173,6 +178,7 @@ class ClothEnv:
         self._build_ffi()
         self._step_jit = jax.jit(self._step)
         self._reset_jit = jax.jit(self._reset)
+        self._plan_jit = jax.jit(self._plan)
         self._render_frame_jit = jax.jit(
             lambda params, x, boxes, size, ss: self._render(x, params, size, ss, boxes)["rgb"], static_argnums=(3, 4))
 
@@ -395,7 +401,7 @@ class ClothEnv:
         jax.debug.callback(check_actions, actions)
         return self._step(state, actions)
 
-    def _plan(self, state, actions):
+    def _plan(self, state, actions, skip_approach: bool = True):
         finite = jnp.all(jnp.isfinite(actions), axis=1, keepdims=True)
         safe = jnp.where(finite, actions, 0.0)  # never let a NaN reach the cloth
         clipped = jnp.any(jnp.abs(safe) > 1.0, axis=1)
@@ -404,7 +410,31 @@ class ClothEnv:
         place = self.camera.uv_to_table(a[:, 2:])[:, :2]
         surface = self.surface_height(state.x, pick, state.params["scale"])
         traj = self.gripper.trajectory(pick, place, self.gripper.grasp_height(surface))
-        return a, clipped, traj
+        return a, clipped, self._skip_approach(traj, state.x, state.params["scale"]) if skip_approach else traj
+
+    def _skip_approach(self, traj, x, scale):
+        """``traj`` without the leading samples in which the descending jaw is still clear of the cloth.
+
+        A control step k moves the jaw from sample k-1 to sample k. While sample k is higher than every particle
+        within reach of the fingers (their footprint about the tip, widened by the collision distance and
+        ``approach_margin``) by that distance plus the margin, the step cannot touch the cloth, and simulating it
+        would only spend time. The shifted trajectory starts at the last such sample; its tail repeats the final
+        sample, where the jaw rests. Only the leading run is cut: the jaw descends straight down over the pick.
+        """
+        reach = self.thickness * scale + self.cfg.approach_margin  # (E,)
+        fh = self.gripper.finger_half_extents
+        half_x = 0.5 * self.cfg.gripper.open_gap + 2.0 * fh[0] + reach
+        half_y = fh[1] + reach
+        d = jnp.abs(x[..., :2] - traj.tip[:, :1, :2])  # (E, N, 2) from the jaw's start, over the pick
+        near = (d[..., 0] <= half_x[:, None]) & (d[..., 1] <= half_y[:, None])
+        top = jnp.max(jnp.where(near, x[..., 2], 0.0), axis=-1)  # the table if nothing is near
+        above = traj.tip[..., 2] > (top + reach)[:, None]  # (E, T)
+        skip = jnp.maximum(jnp.cumprod(above, axis=1).sum(1) - 1, 0)  # (E,) samples to drop
+        t = traj.tip.shape[1]
+        idx = jnp.minimum(jnp.arange(t)[None] + skip[:, None], t - 1)  # (E, T)
+        take = lambda a: jnp.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1)  # noqa: E731
+        return traj._replace(tip=take(traj.tip), gap=take(traj.gap), holding=take(traj.holding),
+                             active=take(traj.active), num_steps=traj.num_steps - skip)
 
     def _step(self, state: State, actions):
         e = self.num_envs
@@ -461,7 +491,7 @@ class ClothEnv:
             jax.block_until_ready(new.x)
         finally:
             self._on_step = None
-        _, _, traj = jax.jit(self._plan)(state, actions)
+        _, _, traj = self._plan_jit(state, actions)
         tip, gap = np.asarray(traj.tip), np.asarray(traj.gap)
         ks = np.minimum([k for k, _ in frames], tip.shape[1] - 1)
         return new, {

@@ -206,6 +206,35 @@ def test_batch_equals_envs_one_by_one(batch_env, single_env):
         assert float(batch.metrics["nc"][e]) == float(one.metrics["nc"][0])
 
 
+def _box_distance(points, centre, half):
+    """Distance from points (N, 3) to an axis-aligned box."""
+    return np.linalg.norm(np.maximum(np.abs(points - centre) - half, 0.0), axis=-1)
+
+
+def test_the_cloth_skips_only_approach_steps_in_which_no_finger_can_touch_it(batch_env):
+    env = batch_env
+    s = env.reset(jax.random.key(4))
+    actions = np.array([[0.0, 0.0, 0.3, 0.2], [0.05, -0.05, -0.2, 0.1], [0.95, 0.95, 0.9, 0.9]], np.float32)
+    _, _, full = env._plan(s, jnp.asarray(actions), skip_approach=False)
+    cut = env._skip_approach(full, s.x, s.params["scale"])
+    skip = np.asarray(full.num_steps - cut.num_steps)
+    assert skip[2] >= 8  # a pick on the bare table corner: the descent to a collision distance (36 mm) above it
+    tip, gap, x = np.asarray(full.tip), np.asarray(full.gap), np.asarray(s.x)
+    for e in range(3):
+        np.testing.assert_array_equal(np.asarray(cut.tip[e, : 300]), tip[e, skip[e] : skip[e] + 300])
+        h = env.thickness * float(s.params["scale"][e])
+        boxes = np.asarray(env.gripper.finger_boxes(jnp.asarray(tip[e]), jnp.asarray(gap[e])))
+        dist = lambda k: min(_box_distance(x[e], c, env.gripper.finger_half_extents).min() for c in boxes[k])  # noqa: E731
+        assert all(dist(k) > h for k in range(skip[e] + 1))  # every dropped control step is clear of the cloth
+    # simulating the whole approach instead changes the result only by the cloth's rest drift
+    whole = simcloth.make_env("towel", num_envs=3, garment_params={"resolution": 12}, approach_margin=1.0)
+    s_cut, s_whole = env.step(s, actions), whole.step(whole.reset(jax.random.key(4)), actions)
+    steps_whole, steps_cut = np.asarray(s_whole.info["sim_steps"]), np.asarray(s_cut.info["sim_steps"])
+    assert np.all(steps_whole >= steps_cut) and steps_whole[2] >= steps_cut[2] + 8
+    drift = np.abs(np.asarray(s_cut.x) - np.asarray(s_whole.x))[2].max()  # the missed grasp's env
+    assert drift < 0.05 * env.thickness
+
+
 def test_nan_action_raises_and_out_of_range_is_clipped_and_flagged(single_env):
     s = single_env.reset(jax.random.key(0))
     with pytest.raises(ValueError, match="not finite"):

@@ -242,18 +242,23 @@ def test_cpu_conv_forms_equal_the_library_layers(name):
     from worldmodel import layers
 
     cfg = load_config(CONFIGS / f"{name}.yaml").model
-    model = build_model(cfg, 0)
+    rngs = nnx.Rngs(0)  # the full-size encoder and decoder alone (the whole model takes ~20 s to initialise)
+    encoder = layers.ConvEncoder(cfg.image.in_channels, cfg.encoder, rngs=rngs)
+    decoder = layers.ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, rngs=rngs)
     x = jax.random.uniform(jax.random.key(0), (2, 64, 64, 3)) - 0.5
-    for layer in model.encoder.convs:
-        a, b = layers.conv(layer, x, cfg.encoder.stride, cpu=True), layers.conv(layer, x, cfg.encoder.stride, cpu=False)
+    # each form jitted as one program: op by op, the many small slices would each compile on their own
+    conv = jax.jit(lambda layer, x, cpu: layers.conv(layer, x, cfg.encoder.stride, cpu=cpu), static_argnums=2)
+    deconv = jax.jit(lambda layer, y, cpu, form: layers.conv_transpose(layer, y, cfg.decoder.stride, cpu=cpu,
+                                                                       form=form), static_argnums=(2, 3))
+    for layer in encoder.convs:
+        a, b = conv(layer, x, True), conv(layer, x, False)
         _close(a, b, tol=1e-4)
         x = jax.nn.relu(b)
-    y = model.decoder.dense(jax.random.normal(jax.random.key(1), (2, cfg.feature_dim)))[:, None, None, :]
-    for layer in model.decoder.deconvs:
-        s = cfg.decoder.stride
-        b = layers.conv_transpose(layer, y, s, cpu=False)
+    y = decoder.dense(jax.random.normal(jax.random.key(1), (2, cfg.feature_dim)))[:, None, None, :]
+    for layer in decoder.deconvs:
+        b = deconv(layer, y, False, None)
         for form in (None, "patch", "scatter"):
-            a = layers.conv_transpose(layer, y, s, cpu=True, form=form)
+            a = deconv(layer, y, True, form)
             assert a.shape == b.shape
             _close(a, b, tol=1e-4)
         y = jax.nn.elu(b)
