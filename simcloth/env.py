@@ -80,9 +80,9 @@ class EnvConfig:
     obs_supersample: int = 2  # colour rays per pixel side for observations (depth/mask use the centre ray)
     coverage_resolution: int = 400  # cells per side of the top-down metric raster ...
     coverage_half_extent: float = 0.8  # ... over this half-width of the table (m): 4 mm cells by default
-    # The cloth is simulated from the approach's last control step that ends with the jaw's tip more than this
-    # (m) above the cloth's top particle plus its collision distance: before that the jaw cannot touch it.
-    # Set it >= the gripper's approach_height to simulate the whole approach.
+    # The cloth is simulated from the descent's last control step that ends with the jaw more than this (m) plus
+    # the collision distance above every particle within the fingers' reach: before it the jaw cannot touch the
+    # cloth (ClothEnv._skip_approach). Set it >= the gripper's approach_height to simulate the whole descent.
     approach_margin: float = 0.01
     camera: CameraConfig = CameraConfig()
     cloth: ClothConfig = ClothConfig()
