@@ -127,8 +127,8 @@ def main(argv=None):
                    help="EnvConfig overrides, dotted for sections, e.g. approach_margin=1.0 gripper.close_steps=3")
     p.add_argument("--kernel-timing", action="store_true", help="add GPU ms per Warp kernel of one more step")
     args = p.parse_args(argv)
-    cloth = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.cloth)}
-    overrides = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
+    pairs = lambda items: {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in items)}  # noqa: E731
+    cloth, overrides = pairs(args.cloth), pairs(args.set)
     for g in args.garments:
         for sc in args.self_collision:
             for e in args.envs:

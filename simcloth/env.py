@@ -416,17 +416,15 @@ class ClothEnv:
         """``traj`` without the leading samples in which the descending jaw is still clear of the cloth.
 
         A control step k moves the jaw from sample k-1 to sample k. While sample k is higher than every particle
-        within reach of the fingers (their footprint about the tip, widened by the collision distance and
+        within reach of the fingers (their boxes at the descent's start, widened by the collision distance and
         ``approach_margin``) by that distance plus the margin, the step cannot touch the cloth, and simulating it
         would only spend time. The shifted trajectory starts at the last such sample; its tail repeats the final
         sample, where the jaw rests. Only the leading run is cut: the jaw descends straight down over the pick.
         """
         reach = self.thickness * scale + self.cfg.approach_margin  # (E,)
-        fh = self.gripper.finger_half_extents
-        half_x = 0.5 * self.cfg.gripper.open_gap + 2.0 * fh[0] + reach
-        half_y = fh[1] + reach
-        d = jnp.abs(x[..., :2] - traj.tip[:, :1, :2])  # (E, N, 2) from the jaw's start, over the pick
-        near = (d[..., 0] <= half_x[:, None]) & (d[..., 1] <= half_y[:, None])
+        boxes = self.gripper.finger_boxes(traj.tip[:, 0], traj.gap[:, 0])  # (E, 2, 3) at the start, over the pick
+        d = jnp.abs(x[:, None, :, :2] - boxes[:, :, None, :2])  # (E, 2, N, 2)
+        near = jnp.all(d <= self.gripper.finger_half_extents[:2] + reach[:, None, None, None], axis=-1).any(1)
         top = jnp.max(jnp.where(near, x[..., 2], 0.0), axis=-1)  # the table if nothing is near
         above = traj.tip[..., 2] > (top + reach)[:, None]  # (E, T)
         skip = jnp.maximum(jnp.cumprod(above, axis=1).sum(1) - 1, 0)  # (E,) samples to drop
