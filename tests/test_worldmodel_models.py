@@ -73,6 +73,23 @@ def test_variant_counts():
     assert d2m["encoder"] == 1_551_312 - 2 * 16 * 48 and d2m["decoder"] == 8_977_299 - 2 * (36 * 48 + 1)
 
 
+
+def test_host_kernel_init_matches_flax_default_distribution():
+    from worldmodel.layers import lecun_normal
+
+    key = jax.random.key(3)
+    for shape in [(600, 1024), (4, 4, 32, 64)]:
+        ours = np.asarray(lecun_normal(key, shape))
+        fan_in = int(np.prod(shape[:-1]))
+        assert ours.shape == shape and ours.dtype == np.float32
+        assert abs(ours.std() * np.sqrt(fan_in) - 1.0) < 0.02
+        assert np.abs(ours).max() * np.sqrt(fan_in) <= 2.0 / 0.87962566103423978 + 1e-6  # truncated at 2 std
+        np.testing.assert_array_equal(ours, np.asarray(lecun_normal(key, shape)))
+    assert not np.array_equal(lecun_normal(key, (8, 8)), lecun_normal(jax.random.key(4), (8, 8)))
+    # Traced keys (eval_shape, jit) fall back to Flax's initialiser and give the same shapes.
+    traced = jax.jit(lambda k: lecun_normal(k, (8, 16)))(key)
+    assert traced.shape == (8, 16) and np.isfinite(np.asarray(traced)).all()
+
 def test_info_cli_prints_table(capsys):
     assert cli.main(["info", "--config", str(CONFIGS / "tssm.yaml")]) == 0
     out = capsys.readouterr().out

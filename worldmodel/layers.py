@@ -6,8 +6,11 @@ Images are channels-last (..., H, W, C). Convolutions use VALID padding so the s
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from worldmodel.config import DecoderConfig, EncoderConfig
@@ -45,10 +48,29 @@ def _flat_apply(fn, x, event_dims: int, pieces: bool = False):
     return y.reshape(lead + y.shape[1:])
 
 
+def lecun_normal(key, shape, dtype=jnp.float32):
+    """Flax's default kernel initialiser (truncated normal within 2 std, variance 1 / fan-in, fan-in = every axis
+    but the last), drawn with NumPy from the bits of ``key``. Why on the host: each kernel shape would otherwise
+    compile its own XLA truncated-normal program, ~0.8 s apiece on a 2-core CPU (building the tiny RSSM: 14.5 s
+    against 1.6 s). Under tracing (``nnx.eval_shape``, ``jit``) the key has no bits and JAX's initialiser is used."""
+    try:
+        bits = np.asarray(jax.random.key_data(key))
+    except jax.errors.TracerArrayConversionError:
+        return nnx.initializers.lecun_normal()(key, shape, dtype)
+    rng = np.random.default_rng(bits.ravel())
+    x = rng.standard_normal(shape)
+    while (out := np.abs(x) > 2.0).any():
+        x[out] = rng.standard_normal(int(out.sum()))
+    # 0.8796... is the std of a unit normal truncated to [-2, 2]: rescale so the kept draws have variance 1 / fan-in.
+    std = 1.0 / math.sqrt(math.prod(shape[:-1])) / 0.87962566103423978
+    return jnp.asarray(x * std, dtype)
+
+
 def linear(in_dim: int, out_dim: int, *, dtype=jnp.float32, rngs: nnx.Rngs, **kw) -> nnx.Linear:
     """A dense layer whose matmul takes ``dtype`` inputs and accumulates and returns float32. Why float32 out: on
     XLA's CPU backend a bfloat16 x bfloat16 -> float32 dot runs 3-6x faster than a float32 one (AMX through
     oneDNN on this project's Xeon) while a bfloat16 -> bfloat16 one runs 3x slower (docs/worldmodel.md)."""
+    kw.setdefault("kernel_init", lecun_normal)
     return nnx.Linear(in_dim, out_dim, dtype=dtype, preferred_element_type=jnp.float32, rngs=rngs, **kw)
 
 
@@ -73,7 +95,8 @@ class ConvEncoder(nnx.Module):
     def __init__(self, in_channels: int, cfg: EncoderConfig, *, dtype=jnp.float32, rngs: nnx.Rngs):
         chans = (in_channels,) + tuple(cfg.channels)
         self.convs = nnx.List([
-            nnx.Conv(a, b, (k, k), strides=(cfg.stride, cfg.stride), padding="VALID", dtype=dtype, rngs=rngs)
+            nnx.Conv(a, b, (k, k), strides=(cfg.stride, cfg.stride), padding="VALID", dtype=dtype,
+                     kernel_init=lecun_normal, rngs=rngs)
             for a, b, k in zip(chans[:-1], chans[1:], cfg.kernels)
         ])
         self.act = cfg.act
@@ -198,7 +221,7 @@ class ConvDecoder(nnx.Module):
         chans = (cfg.embed,) + tuple(cfg.channels) + (out_channels,)
         self.deconvs = nnx.List([
             nnx.ConvTranspose(a, b, (k, k), strides=(cfg.stride, cfg.stride), padding="VALID", dtype=dtype,
-                              rngs=rngs)
+                              kernel_init=lecun_normal, rngs=rngs)
             for a, b, k in zip(chans[:-1], chans[1:], cfg.kernels)
         ])
         self.act = cfg.act
