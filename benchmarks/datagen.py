@@ -50,7 +50,7 @@ def main(argv=None):
 
     from clothwm.config import load
     from datagen.config import DatagenConfig
-    from datagen.runner import generate
+    from datagen.runner import generate, local_gpus
 
     cfg = load(DatagenConfig, args.config, args.overrides)
     with tempfile.TemporaryDirectory(prefix="datagen-bench-") as tmp:
@@ -67,6 +67,7 @@ def main(argv=None):
         "episode_steps": cfg.episode_steps,
         "image_size": cfg.image_size,
         "workers": args.workers,
+        "gpus": len(local_gpus()) if args.workers > 1 else None,  # the workers are spread over these
         "episodes_per_s": s.episodes_written / wall,
         "transitions_per_s": transitions / wall,
         "bytes": s.bytes,

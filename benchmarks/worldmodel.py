@@ -5,6 +5,10 @@ episodes kept on the device and sampled inside the step, as `worldmodel train` d
 
     python benchmarks/worldmodel.py --models rssm tssm --steps 20
     python benchmarks/worldmodel.py --models tssm --imagine-only --candidates 5000 --horizon 3
+    python benchmarks/worldmodel.py --models tssm --train-only --devices 1 2 4 --weak   # batch 50 per GPU
+
+``--devices N ...`` trains on the first N devices for each N (data parallel, as ``worldmodel train``): strong
+scaling splits ``--batch`` over them, ``--weak`` gives each device ``--batch`` sequences.
 """
 
 from __future__ import annotations
@@ -31,9 +35,9 @@ from worldmodel.train import init_state, make_step, step_key  # noqa: E402
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "worldmodel"
 
 
-def _device():
+def _device(n=None):
     d = jax.devices()[0]
-    return f"{d.platform}:{getattr(d, 'device_kind', '?')} x{jax.device_count()}"
+    return f"{d.platform}:{getattr(d, 'device_kind', '?')} x{n or jax.device_count()}"
 
 
 def _peak_bytes():
@@ -45,9 +49,10 @@ def _block(tree):
     jax.tree.map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x, tree)
 
 
-def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, overrides, profile=None):
+def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, overrides, profile=None,
+                devices=None):
     cfg = load_config(CONFIGS / f"{name}.yaml", [f"data.batch={batch}", f"data.seq_len={seq}", *overrides])
-    mesh = parallel.make_mesh()
+    mesh = parallel.make_mesh(jax.devices()[:devices] if devices else None)
     graphdef, tx, state = init_state(cfg)
     state = parallel.replicate(state, mesh)
     _, sampled = make_step(graphdef, tx, cfg, mesh)
@@ -67,8 +72,9 @@ def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, ov
             for i in range(steps + 1, steps + 3):
                 state, m = sampled(state, dev, step_key(0, i))
             _block((state.params, m))
-    return {"bench": "train", "model": name, "device": _device(), "batch": batch, "seq_len": seq,
-            "updates_per_s": steps / dt, "s_per_update": dt / steps, "compile_s": compile_s,
+    return {"bench": "train", "model": name, "device": _device(mesh.size), "devices": mesh.size, "batch": batch,
+            "seq_len": seq, "updates_per_s": steps / dt, "samples_per_s": steps * batch * seq / dt,
+            "s_per_update": dt / steps, "compile_s": compile_s,
             "peak_device_bytes": _peak_bytes(), "loss": float(m["loss"]), "finite": bool(m["finite"])}
 
 
@@ -120,12 +126,16 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--no-uncached", action="store_true")
     p.add_argument("--profile", metavar="DIR", help="also trace two training updates into DIR (jax.profiler)")
+    p.add_argument("--devices", type=int, nargs="+", default=None, metavar="N",
+                   help="train on the first N devices, once per N (default: all of them)")
+    p.add_argument("--weak", action="store_true", help="--batch sequences per device (default: in all)")
     args = p.parse_args(argv)
     for name in args.models:
         if not args.imagine_only:
-            print(json.dumps(bench_train(name, args.steps, args.batch, args.seq, args.episodes, args.set,
-                                         args.profile)),
-                  flush=True)
+            for n in args.devices or [None]:
+                batch = args.batch * (n or jax.device_count()) if args.weak else args.batch
+                print(json.dumps(bench_train(name, args.steps, batch, args.seq, args.episodes, args.set,
+                                             args.profile, n) | {"weak_scaling": args.weak}), flush=True)
         if not args.train_only:
             for rec in bench_imagine(name, args.candidates, args.horizon, args.observed, args.repeats,
                                      not args.no_uncached):

@@ -22,6 +22,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="dataset folder (created if missing)")
     r.add_argument("--episodes", type=int, help="override the config's episode count (a dataset may grow)")
     r.add_argument("--workers", type=int, default=1, help="local worker processes (ray: max tasks in flight)")
+    r.add_argument("--gpus", default="auto", metavar="auto|none|0,1,...",
+                   help="GPUs the local workers are spread over, worker k on the k-th mod their number (default: "
+                        "CUDA_VISIBLE_DEVICES, else every GPU nvidia-smi lists)")
     r.add_argument("--shard-index", type=int, default=0, help="this shard (segments with i %% n == index)")
     r.add_argument("--num-shards", type=int, default=1, help="number of shards")
     r.add_argument("--backend", choices=("local", "ray"), default="local")
@@ -50,6 +53,18 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _gpus(spec: str) -> list[str] | None:
+    """``--gpus``: None = detect, [] = pin nothing, else the listed CUDA device ids."""
+    if spec == "auto":
+        return None
+    if spec == "none":
+        return []
+    ids = [d.strip() for d in spec.split(",")]
+    if not all(ids):
+        raise ConfigError(f"--gpus: expected auto, none or comma-separated GPU ids such as 0,1; got {spec!r}")
+    return ids
+
+
 def _run(args) -> int:
     from datagen.config import DatagenConfig
     from datagen.runner import generate
@@ -61,7 +76,7 @@ def _run(args) -> int:
     summary = generate(cfg, args.out, producer=args.producer, episodes=args.episodes, workers=args.workers,
                        shard_index=args.shard_index, num_shards=args.num_shards, backend=args.backend,
                        progress=not args.no_progress, ray_options=ray_options or None,
-                       ray_address=args.ray_address)
+                       ray_address=args.ray_address, gpus=_gpus(args.gpus))
     for note in summary.notes:
         print(f"datagen: {note}", file=sys.stderr)
     print(summary.line())

@@ -18,6 +18,8 @@ import dataclasses
 import importlib
 import importlib.util
 import multiprocessing
+import os
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -104,7 +106,7 @@ class Summary:
     transitions_written: int
     bytes: int  # size on disk of the whole dataset
     seconds: float
-    notes: tuple[str, ...] = ()  # repairs made while opening (leftovers removed, segments registered)
+    notes: tuple[str, ...] = ()  # repairs made while opening (leftovers removed, segments registered), GPU use
 
     @property
     def complete(self) -> bool:
@@ -237,11 +239,49 @@ class _Progress:
             self.bar.close()
 
 
-def _run_local(todo: list[int], args: tuple, workers: int, on_done: Callable[[tuple], str]) -> None:
+def local_gpus() -> list[str]:
+    """The GPUs of this host that local workers are spread over: the entries of ``CUDA_VISIBLE_DEVICES`` if it is
+    set, else the GPUs ``nvidia-smi -L`` lists (none without an NVIDIA driver). Asked without initialising CUDA,
+    so the parent process holds no GPU memory that its workers need."""
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible is not None:
+        ids = [d.strip() for d in visible.split(",")]
+        return ids[: next((k for k, d in enumerate(ids) if not d or d.startswith("-")), len(ids))]  # CUDA stops there
+    try:
+        listed = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        return []
+    return [str(k) for k in range(sum(line.startswith("GPU ") for line in listed.splitlines()))]
+
+
+def _gpu_slots(workers: int, gpus: list[str]) -> list[tuple[str | None, bool]]:
+    """(GPU, shared) for each worker: worker k gets ``gpus[k % len(gpus)]``; ``shared`` when it has company."""
+    if not gpus:
+        return [(None, False)] * workers
+    mine = [gpus[k % len(gpus)] for k in range(workers)]
+    return [(g, mine.count(g) > 1) for g in mine]
+
+
+def _pin_worker(slots) -> None:
+    """Process-pool initialiser: take a GPU slot before anything in this worker initialises CUDA. Workers sharing
+    a GPU turn off XLA's preallocation (75 % of the card each would not fit twice) unless the user set it."""
+    gpu, shared = slots.get()
+    if gpu is not None:
+        os.environ["CUDA_VISIBLE_DEVICES"] = gpu
+        if shared:
+            os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+
+def _run_local(todo: list[int], args: tuple, workers: int, on_done: Callable[[tuple], str],
+               gpus: list[str]) -> None:
     if workers == 1:
         return _run_inline(todo, args, on_done)
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    slots = ctx.Queue()
+    for slot in _gpu_slots(workers, gpus):
+        slots.put(slot)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pin_worker,
+                             initargs=(slots,)) as pool:
         try:
             futures = {pool.submit(run_segment, *args, i, False) for i in todo}
             while futures:
@@ -297,6 +337,7 @@ def generate(
     progress: bool = True,
     ray_options: dict | None = None,
     ray_address: str | None = None,
+    gpus: list[str] | None = None,
 ) -> Summary:
     """Produce every missing segment of shard ``shard_index``/``num_shards`` of the dataset at ``out``.
 
@@ -305,6 +346,8 @@ def generate(
     ``backend="ray"``: segments become Ray tasks (``ray_options`` go to ``.options()``, e.g. ``num_gpus``);
     ``workers > 1`` then caps the tasks in flight; ``ray_address`` picks the cluster unless Ray is already
     initialised (then it is used as is, and left running). ``out`` must be visible to all Ray nodes.
+    Local workers (``workers > 1``) are spread over ``gpus`` (CUDA device ids; default ``local_gpus()``, ``[]``
+    pins nothing): worker k sees only ``gpus[k % len(gpus)]``. Ray places its tasks itself (``num_gpus``).
     """
     if episodes is not None:
         cfg = dataclasses.replace(cfg, episodes=episodes)
@@ -320,6 +363,10 @@ def generate(
     header = dataset_header(cfg)
     t0 = time.perf_counter()
     _, notes = store.prepare_dataset(root, header)
+    if backend == "local" and workers > 1:
+        gpus = local_gpus() if gpus is None else list(gpus)
+        if gpus:
+            notes.append(f"{workers} workers over GPUs {','.join(gpus)} (worker k on GPU k mod {len(gpus)})")
     todo = [i for i in segments if (store.committed_episodes(root, i) or 0) < len(cfg.segment_range(i))]
     written: list[int] = []
     skipped: list[int] = sorted(set(segments) - set(todo))
@@ -340,7 +387,7 @@ def generate(
         if backend == "ray":
             _run_ray(todo, args, workers, on_done, ray_options, ray_address)
         else:
-            _run_local(todo, args, workers, on_done)
+            _run_local(todo, args, workers, on_done, gpus or [])
     finally:
         bar.close()
     seconds = time.perf_counter() - t0

@@ -19,7 +19,7 @@ from test_datagen_store import REPO, TESTS, fake_producer, tiny, tree_hashes  # 
 
 from clothwm.config import ConfigError, to_dict  # noqa: E402
 from datagen import store  # noqa: E402
-from datagen.runner import generate, shard_segments  # noqa: E402
+from datagen.runner import generate, local_gpus, shard_segments  # noqa: E402
 from datagen.verify import verify_dataset  # noqa: E402
 
 ENV = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), str(TESTS), os.environ.get("PYTHONPATH", "")]))
@@ -109,6 +109,39 @@ def test_shards_and_workers_match_one_run(tmp_path):
         assert tree_hashes(tmp_path / other) == tree_hashes(tmp_path / "one")
     again = generate(tiny(), tmp_path / "one", producer=fake_producer, progress=False)
     assert again.written == () and again.skipped == (0, 1, 2)
+
+
+@pytest.mark.parametrize("gpus, workers", [(["0", "1"], 2), (["3"], 2)])
+def test_local_workers_are_spread_over_the_gpus(tmp_path, monkeypatch, gpus, workers):
+    log = tmp_path / "gpus.log"
+    monkeypatch.setenv("FAKE_GPU_LOG", str(log))
+    monkeypatch.setenv("FAKE_SLEEP", "0.5")  # so both workers take a segment
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
+    s = generate(tiny(), tmp_path / "d", producer=fake_producer, progress=False, workers=workers, gpus=gpus)
+    assert s.written == (0, 1, 2) and any("over GPUs" in n for n in s.notes)
+    seen = {pid: (gpu, prealloc) for pid, gpu, prealloc in (line.split() for line in log.read_text().splitlines())}
+    assert len(seen) == workers
+    if len(gpus) == workers:  # one worker per GPU, each keeps XLA's preallocation
+        assert sorted(g for g, _ in seen.values()) == gpus and {p for _, p in seen.values()} == {"-"}
+    else:  # two workers share the GPU: no preallocation
+        assert set(seen.values()) == {(gpus[0], "false")}
+    assert tree_hashes(tmp_path / "d") == tree_hashes(generate(tiny(), tmp_path / "one", producer=fake_producer,
+                                                               progress=False).path)
+
+
+def test_gpu_detection_reads_cuda_visible_devices(monkeypatch, tmp_path, capsys):
+    from datagen import cli
+
+    out = tmp_path / "never"
+    assert cli.main(["run", "--config", str(REPO / "configs/datagen/tiny.yaml"), "--out", str(out),
+                     "--gpus", "0,,1"]) == 1
+    assert "--gpus" in capsys.readouterr().err and not out.exists()
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "2,0")
+    assert local_gpus() == ["2", "0"]
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "1,-1,3")  # CUDA ignores everything from an invalid entry on
+    assert local_gpus() == ["1"]
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")
+    assert local_gpus() == []
 
 
 def test_reader_during_generation_sees_only_committed(tmp_path):

@@ -33,11 +33,16 @@ def fake_producer(cfg: DatagenConfig, index: int) -> dict:
 
     Encodes time so alignment is testable: rgb[t, 0, 0, 0] = t, action[t, 0] = t / 100,
     reward[t] = (t + 1) / 100 (it is r_{t+1}), nc[t] = t / 100. Test hooks via environment: FAKE_LOG
-    (append "pid segment" per call), FAKE_SLEEP (seconds per call).
+    (append "pid segment" per call), FAKE_GPU_LOG (append "pid CUDA_VISIBLE_DEVICES XLA_PYTHON_CLIENT_PREALLOCATE"),
+    FAKE_SLEEP (seconds per call).
     """
     if os.environ.get("FAKE_LOG"):
         with open(os.environ["FAKE_LOG"], "a") as f:
             f.write(f"{os.getpid()} {index}\n")
+    if os.environ.get("FAKE_GPU_LOG"):
+        with open(os.environ["FAKE_GPU_LOG"], "a") as f:
+            env = [os.environ.get(k, "-") for k in ("CUDA_VISIBLE_DEVICES", "XLA_PYTHON_CLIENT_PREALLOCATE")]
+            f.write(f"{os.getpid()} {' '.join(env)}\n")
     if os.environ.get("FAKE_SLEEP"):
         time.sleep(float(os.environ["FAKE_SLEEP"]))
     T, H = cfg.observations, cfg.image_size

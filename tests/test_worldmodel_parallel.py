@@ -1,4 +1,5 @@
-"""Data parallelism: the 8-device (CPU) update equals the 1-device update within float tolerance."""
+"""Data parallelism: the 8-device (CPU) update, and a 3-device one with an uneven split of the batch, equal the
+1-device update within float tolerance."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ SCRIPT = textwrap.dedent("""
     cfg = load_config("configs/worldmodel/tssm-tiny.yaml", ["data.batch=8", "model.tssm.dropout=0.0"])
     steps = wdata.to_steps(episodes(n=4, T=5, size=64, seed=1), cfg.model.image)
     out = {}
-    for n in (1, 8):
+    for n in (1, 8, 3):  # 8 rows over 3 devices: XLA pads the uneven split
         mesh = parallel.make_mesh(jax.devices()[:n])
         graphdef, tx, state = init_state(cfg)
         state = parallel.replicate(state, mesh)
@@ -33,12 +34,14 @@ SCRIPT = textwrap.dedent("""
         if n == 8:
             leaf = jax.tree.leaves(state.params)[0]
             assert len(leaf.sharding.device_set) == 8
-    (p1, l1), (p8, l8) = out[1], out[8]
-    assert abs(l1 - l8) <= 1e-4 * abs(l1), (l1, l8)
-    err = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in
-              zip(jax.tree.leaves(p1), jax.tree.leaves(p8)))
-    assert err < 1e-4, err
-    print("OK", l1, l8, err)
+    p1, l1 = out[1]
+    for n in (8, 3):
+        pn, ln = out[n]
+        assert abs(l1 - ln) <= 1e-4 * abs(l1), (n, l1, ln)
+        err = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in
+                  zip(jax.tree.leaves(p1), jax.tree.leaves(pn)))
+        assert err < 1e-4, (n, err)
+    print("OK", l1, out[8][1], out[3][1])
 """)
 
 

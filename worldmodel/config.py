@@ -250,7 +250,7 @@ class OptimConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    batch: int = 50  # sequences per update (divisible by the number of devices)
+    batch: int = 50  # sequences per update (split over the devices; divisible by their number when streamed)
     seq_len: int = 50  # steps per sampled window; a window may run on into the next episodes
     augment: bool = True  # trajectory-level 90-degree rotations and flips
     split: str = "train"  # dataset split trained on: train, val, eval or all

@@ -241,8 +241,6 @@ def train(cfg: WorldModelConfig, episodes, out, steps: int | None = None, progre
     run = Path(out)
     run.mkdir(parents=True, exist_ok=True)
     mesh = parallel.make_mesh()
-    if cfg.data.batch % mesh.size:
-        raise ConfigError(f"data.batch: {cfg.data.batch} is not divisible by the {mesh.size} devices")
     graphdef, tx, state = init_state(cfg)
     mgr = ckpt.manager(run, cfg.train.keep)
     start = 0
@@ -264,6 +262,9 @@ def train(cfg: WorldModelConfig, episodes, out, steps: int | None = None, progre
         stream_steps = wdata.to_steps(episodes, cfg.model.image)
         on_device = cfg.data.in_memory == "always" or (
             cfg.data.in_memory == "auto" and _fits_on_device(stream_steps, cfg.data.device_fraction))
+    if not on_device and cfg.data.batch % mesh.size:  # in device memory XLA pads an uneven split itself
+        raise ConfigError(f"data.batch: {cfg.data.batch} is not divisible by the {mesh.size} devices, which a "
+                          "dataset streamed from the host needs (one that fits in device memory does not)")
     stream = None
     if on_device:
         dev_steps = parallel.replicate_host(stream_steps, mesh)
