@@ -65,7 +65,7 @@ def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int
             planner.plan(img, act, first, masks, jax.random.key(repeats + 1))
     step_ms = 1e3 * float(np.median(times))
     return {"bench": "plan", "model": name, "envs": envs, "population": cem.population,
-            "iterations": cem.iterations, "horizon": cem.horizon, "observed_steps": observed,
+            "iterations": cem.iterations, "horizon": cem.horizon, "unroll": cem.unroll, "observed_steps": observed,
             "compile_s": round(compile_s, 2), "step_ms_median": round(step_ms, 2),
             "ms_per_action": round(step_ms / envs, 2), "repeats": repeats, "device": _device(),
             "compute_dtype": cfg.model.compute_dtype}
@@ -103,6 +103,7 @@ def main():
     p.add_argument("--population", type=int, default=5000)
     p.add_argument("--iterations", type=int, default=100)
     p.add_argument("--horizon", type=int, default=1)
+    p.add_argument("--unroll", type=int, default=1, help="CEM iterations per compiled loop trip (cem.unroll)")
     p.add_argument("--observed", type=int, default=10, help="observed history length when planning")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--live", action="store_true", help="time a live evaluation instead")
@@ -114,7 +115,8 @@ def main():
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="world-model config override, e.g. model.compute_dtype=bfloat16")
     args = p.parse_args()
-    cem = CEMConfig(population=args.population, iterations=args.iterations, horizon=args.horizon)
+    cem = CEMConfig(population=args.population, iterations=args.iterations, horizon=args.horizon,
+                    unroll=args.unroll)
     if args.live:
         for row in bench_live(args.agents, args.episodes, args.steps, cem, args.resolution):
             print(json.dumps(row), flush=True)

@@ -34,6 +34,7 @@ class CEMConfig:
     off_mask: Literal["exclude", "snap", "allow"] = "exclude"  # what happens to a first pick off the mask
     warm_start: bool = False  # start from the previous plan shifted by one step instead of mean 0
     sample_imagination: bool = False  # score candidates on sampled (True) or mean (False) prior states
+    unroll: int = 1  # iterations per trip of the compiled loop: fewer trips and fusion across them (a GPU knob)
 
     def __post_init__(self):
         check(self.population >= 2, "population", "must be >= 2")
@@ -41,6 +42,7 @@ class CEMConfig:
         check(0.0 < self.elite_fraction <= 1.0, "elite_fraction", "must be in (0, 1]")
         check(self.horizon >= 1, "horizon", "must be >= 1")
         check(self.init_std > 0, "init_std", "must be > 0")
+        check(self.unroll >= 1, "unroll", "must be >= 1")
 
     @property
     def elites(self) -> int:
@@ -127,7 +129,7 @@ def cem(cost_fn: Callable, key, cfg: CEMConfig, mask=None, mean=None):
 
     keys = jax.random.split(key, cfg.iterations)
     init = (mean, std, jnp.clip(mean, -1.0, 1.0), jnp.asarray(jnp.inf))
-    (mean, std, best, best_cost), n_valid = jax.lax.scan(iteration, init, keys)
+    (mean, std, best, best_cost), n_valid = jax.lax.scan(iteration, init, keys, unroll=cfg.unroll)
     plan = jnp.clip(mean, -1.0, 1.0)
     if constrained:
         # The mean of on-cloth picks can fall off a non-convex mask: then return the best valid candidate seen.

@@ -1,5 +1,7 @@
 """CEM: convergence, agreement with a plain NumPy reference on the same noise, the mask constraint, keys."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -114,6 +116,9 @@ def test_same_key_same_plan_and_batched_equals_single():
     for i in range(3):
         np.testing.assert_allclose(batched[i], run(keys[i], targets[i]), atol=1e-6)
     np.testing.assert_array_equal(run(keys[0], targets[0]), run(keys[0], targets[0]))
+    unrolled = dataclasses.replace(cfg, unroll=2)  # 3 iterations in trips of 2: the same algorithm
+    plan = jax.jit(lambda k, t: cem(lambda c, _: jnp.sum((c - t) ** 2, axis=(1, 2)), k, unrolled)[0])
+    np.testing.assert_allclose(plan(keys[1], targets[1]), run(keys[1], targets[1]), atol=1e-6)
 
 
 def test_bad_config_names_the_key():

@@ -7,6 +7,10 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/profile}; mkdir -p "$OUT"
 timeout 100 python3 benchmarks/planners.py --models tssm --envs 1 --repeats 3 --set model.compute_dtype=bfloat16 \
   --profile /tmp/prof 2>&1 | grep '^{' | tee -a "$OUT/planners.jsonl"
+for u in 5 20; do  # CEM iterations per loop trip (cem.unroll): does the loop's per-trip cost matter?
+  timeout 60 python3 benchmarks/planners.py --models tssm --envs 1 --repeats 3 --unroll $u \
+    --set model.compute_dtype=bfloat16 2>&1 | grep '^{' | tee -a "$OUT/planners.jsonl"
+done
 timeout 120 python3 benchmarks/worldmodel.py --models tssm --train-only --steps 10 --set model.compute_dtype=bfloat16 \
   --profile /tmp/prof 2>&1 | grep '^{' | tee -a "$OUT/worldmodel.jsonl"
 for d in /tmp/prof/*/; do
