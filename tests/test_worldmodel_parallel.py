@@ -1,5 +1,5 @@
 """Data parallelism: the 8-device (CPU) update, and a 3-device one with an uneven split of the batch, equal the
-1-device update within float tolerance."""
+1-device update within float tolerance; a streamed batch that does not split evenly is a clear error."""
 
 from __future__ import annotations
 
@@ -41,6 +41,16 @@ SCRIPT = textwrap.dedent("""
         err = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in
                   zip(jax.tree.leaves(p1), jax.tree.leaves(pn)))
         assert err < 1e-4, (n, err)
+    # Streamed from the host, each window is split on the host: an uneven split is a clear error, not a crash.
+    import tempfile
+    from clothwm.config import ConfigError
+    from worldmodel.train import train
+    stream = load_config("configs/worldmodel/tssm-tiny.yaml", ["data.batch=6", "data.in_memory=never"])
+    try:
+        train(stream, episodes(n=4, T=5, size=64, seed=1), tempfile.mkdtemp(), steps=1, progress=False)
+        raise AssertionError("an uneven streamed split trained")
+    except ConfigError as e:
+        assert "6 is not divisible by the 8 devices" in str(e), e
     print("OK", l1, out[8][1], out[3][1])
 """)
 
