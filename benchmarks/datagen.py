@@ -67,7 +67,7 @@ def main(argv=None):
         "episode_steps": cfg.episode_steps,
         "image_size": cfg.image_size,
         "workers": args.workers,
-        "gpus": len(local_gpus()) if args.workers > 1 else None,  # the workers are spread over these
+        "gpus": min(args.workers, len(local_gpus())) if args.workers > 1 else None,  # GPUs the workers use
         "episodes_per_s": s.episodes_written / wall,
         "transitions_per_s": transitions / wall,
         "bytes": s.bytes,
