@@ -52,7 +52,7 @@ def lecun_normal(key, shape, dtype=jnp.float32):
     """Flax's default kernel initialiser (truncated normal within 2 std, variance 1 / fan-in, fan-in = every axis
     but the last), drawn with NumPy from the bits of ``key``. Why on the host: each kernel shape would otherwise
     compile its own XLA truncated-normal program, ~0.8 s apiece on a 2-core CPU (building the tiny RSSM: 14.5 s
-    against 1.6 s). Under tracing (``nnx.eval_shape``, ``jit``) the key has no bits and JAX's initialiser is used."""
+    against 1.3 s). Under tracing (``nnx.eval_shape``, ``jit``) the key has no bits and JAX's initialiser is used."""
     try:
         bits = np.asarray(jax.random.key_data(key))
     except jax.errors.TracerArrayConversionError:
