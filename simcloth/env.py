@@ -401,7 +401,7 @@ class ClothEnv:
         jax.debug.callback(check_actions, actions)
         return self._step(state, actions)
 
-    def _plan(self, state, actions, skip_approach: bool = True):
+    def _plan(self, state, actions):
         finite = jnp.all(jnp.isfinite(actions), axis=1, keepdims=True)
         safe = jnp.where(finite, actions, 0.0)  # never let a NaN reach the cloth
         clipped = jnp.any(jnp.abs(safe) > 1.0, axis=1)
@@ -410,7 +410,7 @@ class ClothEnv:
         place = self.camera.uv_to_table(a[:, 2:])[:, :2]
         surface = self.surface_height(state.x, pick, state.params["scale"])
         traj = self.gripper.trajectory(pick, place, self.gripper.grasp_height(surface))
-        return a, clipped, self._skip_approach(traj, state.x, state.params["scale"]) if skip_approach else traj
+        return a, clipped, self._skip_approach(traj, state.x, state.params["scale"])
 
     def _skip_approach(self, traj, x, scale):
         """``traj`` without the leading samples in which the descending jaw is still clear of the cloth.

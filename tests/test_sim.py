@@ -215,7 +215,9 @@ def test_the_cloth_skips_only_approach_steps_in_which_no_finger_can_touch_it(bat
     env = batch_env
     s = env.reset(jax.random.key(4))
     actions = np.array([[0.0, 0.0, 0.3, 0.2], [0.05, -0.05, -0.2, 0.1], [0.95, 0.95, 0.9, 0.9]], np.float32)
-    _, _, full = env._plan(s, jnp.asarray(actions), skip_approach=False)
+    # The same env that simulates the whole descent (no sample is 1 m above the cloth): its plan is uncut.
+    whole = simcloth.make_env("towel", num_envs=3, garment_params={"resolution": 12}, approach_margin=1.0)
+    _, _, full = whole._plan(s, jnp.asarray(actions))
     cut = env._skip_approach(full, s.x, s.params["scale"])
     skip = np.asarray(full.num_steps - cut.num_steps)
     assert skip[2] >= 8  # a pick on the bare table corner: the descent to a collision distance (36 mm) above it
@@ -227,7 +229,6 @@ def test_the_cloth_skips_only_approach_steps_in_which_no_finger_can_touch_it(bat
         dist = lambda k: min(_box_distance(x[e], c, env.gripper.finger_half_extents).min() for c in boxes[k])  # noqa: E731
         assert all(dist(k) > h for k in range(skip[e] + 1))  # every dropped control step is clear of the cloth
     # simulating the whole approach instead changes the result only by the cloth's rest drift
-    whole = simcloth.make_env("towel", num_envs=3, garment_params={"resolution": 12}, approach_margin=1.0)
     s_cut, s_whole = env.step(s, actions), whole.step(whole.reset(jax.random.key(4)), actions)
     steps_whole, steps_cut = np.asarray(s_whole.info["sim_steps"]), np.asarray(s_cut.info["sim_steps"])
     assert np.all(steps_whole >= steps_cut) and steps_whole[2] >= steps_cut[2] + 8
