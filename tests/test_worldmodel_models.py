@@ -73,7 +73,6 @@ def test_variant_counts():
     assert d2m["encoder"] == 1_551_312 - 2 * 16 * 48 and d2m["decoder"] == 8_977_299 - 2 * (36 * 48 + 1)
 
 
-
 def test_host_kernel_init_matches_flax_default_distribution():
     from worldmodel.layers import lecun_normal
 
@@ -89,6 +88,7 @@ def test_host_kernel_init_matches_flax_default_distribution():
     # Traced keys (eval_shape, jit) fall back to Flax's initialiser and give the same shapes.
     traced = jax.jit(lambda k: lecun_normal(k, (8, 16)))(key)
     assert traced.shape == (8, 16) and np.isfinite(np.asarray(traced)).all()
+
 
 def test_info_cli_prints_table(capsys):
     assert cli.main(["info", "--config", str(CONFIGS / "tssm.yaml")]) == 0
@@ -259,7 +259,7 @@ def test_cpu_conv_forms_equal_the_library_layers(name):
     from worldmodel import layers
 
     cfg = load_config(CONFIGS / f"{name}.yaml").model
-    rngs = nnx.Rngs(0)  # the full-size encoder and decoder alone (the whole model takes ~20 s to initialise)
+    rngs = nnx.Rngs(0)  # the full-size encoder and decoder alone: the layers whose forms are compared
     encoder = layers.ConvEncoder(cfg.image.in_channels, cfg.encoder, rngs=rngs)
     decoder = layers.ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, rngs=rngs)
     x = jax.random.uniform(jax.random.key(0), (2, 64, 64, 3)) - 0.5
