@@ -35,7 +35,7 @@ import warp as wp
 from clothwm.config import check
 from simcloth.topology import SpringTable, color_constraints, particle_spacing, springs_rest
 
-
+wp.set_module_options({"enable_backward": False})  # nothing differentiates through them; adjoints cost compile time
 
 
 @dataclasses.dataclass(frozen=True)
@@ -264,7 +264,7 @@ def _grid_kernel(chunk: int):
     Envs that are not stale return at once, so the cost follows the rebuilds, not the batch (the split form
     clears and scans every env's table on every contact substep). Writes what _grid_clear .. _grid_scatter do."""
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def grid(
         p: wp.array(dtype=wp.vec3),
         stale: wp.array2d(dtype=wp.int32),
@@ -535,7 +535,7 @@ def _solve_kernel(cap: int):
     order as the separate kernels, so results are identical; on the CPU a block is one thread (the serial sweep).
     """
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def solve(
         x: wp.array(dtype=wp.vec3),
         v: wp.array(dtype=wp.vec3),
@@ -750,7 +750,7 @@ def _contact_kernel(cap: int):
     position goes to shared memory, and only after a block barrier (all reads of the old positions done) are the
     positions and velocities written. Same arithmetic as _collide then _update (no contact counts are kept)."""
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def contact(
         x: wp.array(dtype=wp.vec3),
         p: wp.array(dtype=wp.vec3),

@@ -14,6 +14,8 @@ import warp as wp
 
 from simcloth.render import check_triangles
 
+wp.set_module_options({"enable_backward": False})  # nothing differentiates through them; adjoints cost compile time
+
 #: Height written to cells no triangle covers.
 EMPTY_HEIGHT = -1.0
 

@@ -31,6 +31,8 @@ import warp as wp
 
 from clothwm.config import check
 
+wp.set_module_options({"enable_backward": False})  # nothing differentiates through them; adjoints cost compile time
+
 #: Floats per box in the ``boxes`` array: centre xyz, rotation quaternion (w, x, y, z) as MuJoCo stores it,
 #: half-extents xyz.
 BOX_STRIDE = 10

@@ -290,6 +290,17 @@ def test_coloured_launches_equal_the_serial_sweep():
     assert not np.array_equal(serial.numpy(), start)
 
 
+def test_simulator_kernels_compile_no_adjoints():
+    """Nothing differentiates through the Warp kernels, so none builds its adjoint (which doubled the compile
+    time of a fresh machine's first simulator step)."""
+    from simcloth import cloth, raster, render
+    kernels = [k for m in (cloth, render, raster) for k in vars(m).values() if isinstance(k, wp.Kernel)]
+    kernels += [cloth._solve_kernel(1024), cloth._contact_kernel(1024), cloth._grid_kernel(1024)]
+    assert len(kernels) > 10
+    for k in kernels:
+        assert k.options.get("enable_backward", k.module.options["enable_backward"]) is False, k.key
+
+
 def test_fused_solve_equals_the_split_launches():
     """The fused substep kernel (predict, sweep, tether, skin check in one launch) changes no bit of the result:
     a crumpled reset and two pick-and-places of a batch, with grasps, self-collision and list rebuilds."""
