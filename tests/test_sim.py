@@ -301,6 +301,25 @@ def test_simulator_kernels_compile_no_adjoints():
         assert k.options.get("enable_backward", k.module.options["enable_backward"]) is False, k.key
 
 
+@pytest.mark.skipif(90 not in wp.get_cuda_supported_archs(), reason="this Warp build cannot compile for CUDA")
+def test_kernels_compile_for_an_h100_without_one(tmp_path):
+    """The CUDA build of every simulator kernel -- the fused kernels' shared-memory tiles and block barriers only
+    exist there -- compiles for sm_90 ahead of time (NVRTC, no GPU needed), and the largest tile that
+    ``solver: auto`` fuses stays within an H100's 227 kB of shared memory per block."""
+    import json
+    from simcloth import cloth, raster, render
+    biggest = cloth.FUSED_MAX_SHARED_BYTES // 12 // 1024 * 1024
+    modules = {m.__name__: wp.get_module(m.__name__) for m in (cloth, render, raster)}
+    for cap in (1024, biggest):
+        for k in (cloth._solve_kernel(cap), cloth._contact_kernel(cap), cloth._grid_kernel(1024)):
+            modules[f"{k.key}_{cap}"] = k.module
+    for name, module in modules.items():
+        assert wp.compile_aot_module(module, arch=90, module_dir=tmp_path / name), name
+    smem = {k: v for f in tmp_path.glob("*/*.meta") for k, v in json.loads(f.read_text()).items()}
+    assert smem and not any("backward" in k for k in smem)
+    assert max(smem.values()) == 12 * biggest <= 227 * 1024
+
+
 def test_fused_solve_equals_the_split_launches():
     """The fused substep kernel (predict, sweep, tether, skin check in one launch) changes no bit of the result:
     a crumpled reset and two pick-and-places of a batch, with grasps, self-collision and list rebuilds."""
