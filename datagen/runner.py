@@ -305,7 +305,10 @@ def _run_ray(todo: list[int], args: tuple, workers: int, on_done: Callable[[tupl
     if started:
         ray.init(address=address)  # None: RAY_ADDRESS if set, else a local instance
     try:
-        task = ray.remote(run_segment).options(**({"num_cpus": 1} | dict(ray_options or {})))
+        # A task that asks for no GPU sees all of them and would simulate on the first, with every other task: on a
+        # cluster with GPUs each segment takes one (Ray then sets CUDA_VISIBLE_DEVICES), as local workers do.
+        gpu = {"num_gpus": 1} if ray.cluster_resources().get("GPU", 0) >= 1 else {}
+        task = ray.remote(run_segment).options(**({"num_cpus": 1} | gpu | dict(ray_options or {})))
         limit = workers if workers > 1 else len(todo)
         queue = [(i, False) for i in todo]
         pending: dict[Any, int] = {}
@@ -347,7 +350,8 @@ def generate(
     ``workers > 1`` then caps the tasks in flight; ``ray_address`` picks the cluster unless Ray is already
     initialised (then it is used as is, and left running). ``out`` must be visible to all Ray nodes.
     Local workers (``workers > 1``) are spread over ``gpus`` (CUDA device ids; default ``local_gpus()``, ``[]``
-    pins nothing): worker k sees only ``gpus[k % len(gpus)]``. Ray places its tasks itself (``num_gpus``).
+    pins nothing): worker k sees only ``gpus[k % len(gpus)]``. Ray places its tasks itself: one GPU each when the
+    cluster has GPUs, unless ``ray_options`` say otherwise.
     """
     if episodes is not None:
         cfg = dataclasses.replace(cfg, episodes=episodes)

@@ -217,13 +217,20 @@ def test_two_concurrent_runs_never_write_the_same_segment(tmp_path):
 
 def test_ray_backend_matches_local(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'clothwm[ray]')")
+    """On a local Ray instance that says it has two GPUs every segment's task is given one of them (a task that
+    asks for none would see both, like every other task), and the dataset is byte-identical to a local run's."""
     monkeypatch.setenv("PYTHONPATH", ENV["PYTHONPATH"])  # Ray workers inherit it and import the fake producer
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    log = tmp_path / "gpus.log"
+    monkeypatch.setenv("FAKE_GPU_LOG", str(log))
+    ray.init(num_cpus=2, num_gpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         summary = generate(tiny(), tmp_path / "ray", producer=fake_producer, backend="ray", progress=False)
     finally:
         ray.shutdown()
     assert summary.written == (0, 1, 2) and summary.complete
+    seen = [line.split()[1] for line in log.read_text().splitlines()]
+    assert len(seen) == 3 and set(seen) <= {"0", "1"}, seen
+    monkeypatch.delenv("FAKE_GPU_LOG")
     generate(tiny(), tmp_path / "local", producer=fake_producer, progress=False)
     assert (tmp_path / "ray/manifest.json").read_bytes() == (tmp_path / "local/manifest.json").read_bytes()
     assert tree_hashes(tmp_path / "ray") == tree_hashes(tmp_path / "local")
