@@ -63,8 +63,10 @@ def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, ov
     _block(m)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
+    losses = []  # device scalars, read after the timing (a read per update would stall the device)
     for i in range(1, steps + 1):
         state, m = sampled(state, dev, step_key(0, i))
+        losses.append(m["loss"])
     _block((state.params, m))
     dt = time.perf_counter() - t0
     if profile:  # two more updates under XLA's profiler (a Perfetto trace: per-op device time)
@@ -75,7 +77,15 @@ def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, ov
     return {"bench": "train", "model": name, "device": _device(mesh.size), "devices": mesh.size, "batch": batch,
             "seq_len": seq, "updates_per_s": steps / dt, "samples_per_s": steps * batch * seq / dt,
             "s_per_update": dt / steps, "compile_s": compile_s,
-            "peak_device_bytes": _peak_bytes(), "loss": float(m["loss"]), "finite": bool(m["finite"])}
+            "peak_device_bytes": _peak_bytes(), "loss": float(m["loss"]), "finite": bool(m["finite"]),
+            "losses": [float(x) for x in jax.device_get(losses)]}
+
+
+def curve_gap(losses, reference, window: int = 20) -> float:
+    """Largest relative gap between two loss curves' moving averages over ``window`` updates."""
+    kernel = np.ones(window) / window
+    a, b = (np.convolve(np.asarray(x, float), kernel, "valid") for x in (losses, reference))
+    return float(np.max(np.abs(a - b) / np.abs(b)))
 
 
 def bench_imagine(name: str, candidates: int, horizon: int, observed: int, repeats: int, uncached: bool):
@@ -129,13 +139,21 @@ def main(argv=None):
     p.add_argument("--devices", type=int, nargs="+", default=None, metavar="N",
                    help="train on the first N devices, once per N (default: all of them)")
     p.add_argument("--weak", action="store_true", help="--batch sequences per device (default: in all)")
+    p.add_argument("--losses", action="store_true",
+                   help="record every update's loss, and with several --devices the curves' largest relative gap "
+                        "to the first count's (20-update moving averages; strong scaling: the same batches)")
     args = p.parse_args(argv)
     for name in args.models:
         if not args.imagine_only:
+            first = None
             for n in args.devices or [None]:
                 batch = args.batch * (n or jax.device_count()) if args.weak else args.batch
-                print(json.dumps(bench_train(name, args.steps, batch, args.seq, args.episodes, args.set,
-                                             args.profile, n) | {"weak_scaling": args.weak}), flush=True)
+                rec = bench_train(name, args.steps, batch, args.seq, args.episodes, args.set, args.profile, n)
+                losses = rec.pop("losses")
+                if args.losses:
+                    first = first or losses
+                    rec |= {"losses": losses, "loss_curve_gap": curve_gap(losses, first)}
+                print(json.dumps(rec | {"weak_scaling": args.weak}), flush=True)
         if not args.train_only:
             for rec in bench_imagine(name, args.candidates, args.horizon, args.observed, args.repeats,
                                      not args.no_uncached):

@@ -4,9 +4,11 @@
 #
 #   bash tools/gpu/scaling.sh train      # TSSM and RSSM, bfloat16: strong (batch 50 in all) and weak (50 per GPU)
 #   bash tools/gpu/scaling.sh datagen    # towel datagen with 1, 2, ... G local workers, one per GPU
+#   bash tools/gpu/scaling.sh curve      # the first minutes' loss curve on all G GPUs against one GPU's
 #
-# Environment: GPUS (device counts, default "1 2 4 8" up to what nvidia-smi lists), MODELS (default "tssm rssm"),
-# EPISODES (datagen episodes per worker, default 256), SEGMENT (episodes per segment, default 128).
+# Environment: GPUS (device counts, default "1 2 4 8" up to what nvidia-smi lists), MODELS (default "tssm rssm";
+# for curve one model per call fits the 10 minutes), EPISODES (datagen episodes per worker, default 256), SEGMENT
+# (episodes per segment, default 128), STEPS (curve updates, default 2000).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2 NCCL_NVLS_ENABLE=0
 OUT=${OUT:-/tmp/scaling}; mkdir -p "$OUT"
@@ -23,10 +25,15 @@ case ${1:-train} in
           --set model.compute_dtype=bfloat16 2>&1 | json "train-$mode"
       done
     done ;;
+  curve)  # strong scaling (the same batches), every update's loss, and the curves' gap (benchmarks/worldmodel.py)
+    for m in ${MODELS:-tssm rssm}; do
+      timeout 560 python3 benchmarks/worldmodel.py --models "$m" --train-only --steps "${STEPS:-2000}" --losses \
+        --devices 1 "$G" --set model.compute_dtype=bfloat16 2>&1 | json train-curve
+    done ;;
   datagen)
     for n in $COUNTS; do
       timeout 400 python3 benchmarks/datagen.py --config configs/datagen/towel.yaml --workers "$n" \
         --episodes $(( n * ${EPISODES:-256} )) --set episodes_per_segment="${SEGMENT:-128}" 2>&1 | json datagen
     done ;;
-  *) echo "usage: $0 train|datagen" >&2; exit 2 ;;
+  *) echo "usage: $0 train|datagen|curve" >&2; exit 2 ;;
 esac
