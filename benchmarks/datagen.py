@@ -7,6 +7,7 @@ Example:
 
     python benchmarks/datagen.py --config configs/datagen/tiny.yaml
     python benchmarks/datagen.py --config configs/datagen/towel.yaml --episodes 64 --workers 2
+    python benchmarks/datagen.py --config configs/datagen/towel.yaml --episodes 512 --workers 4 --backend ray
 """
 
 from __future__ import annotations
@@ -38,7 +39,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default=str(ROOT / "configs" / "datagen" / "tiny.yaml"))
     p.add_argument("--episodes", type=int, default=None, help="override the config's episode count")
-    p.add_argument("--workers", type=int, default=1, help="local worker processes")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes (with ray: tasks in flight)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="ray: segments as tasks of a local Ray instance, one GPU each where there are GPUs")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key (YAML value), as `datagen run --set`; repeatable")
     p.add_argument("--out", default=None, help="write the dataset here and keep it (default: a temporary folder)")
@@ -56,7 +59,7 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix="datagen-bench-") as tmp:
         out = Path(args.out) if args.out else Path(tmp) / "ds"
         t0 = time.perf_counter()
-        s = generate(cfg, out, episodes=args.episodes, workers=args.workers, progress=False)
+        s = generate(cfg, out, episodes=args.episodes, workers=args.workers, backend=args.backend, progress=False)
         wall = time.perf_counter() - t0
     transitions = s.transitions_written
     print(json.dumps({
@@ -67,6 +70,7 @@ def main(argv=None):
         "episode_steps": cfg.episode_steps,
         "image_size": cfg.image_size,
         "workers": args.workers,
+        "backend": args.backend,
         "gpus": min(args.workers, len(local_gpus())) if args.workers > 1 else None,  # GPUs the workers use
         "episodes_per_s": s.episodes_written / wall,
         "transitions_per_s": transitions / wall,

@@ -3,7 +3,7 @@
 # $OUT/scaling.jsonl. Keep NCCL_NVLS_ENABLE=0 and the other multicast-off variables the machine sets (KINDS.md).
 #
 #   bash tools/gpu/scaling.sh train      # TSSM and RSSM, bfloat16: strong (batch 50 in all) and weak (50 per GPU)
-#   bash tools/gpu/scaling.sh datagen    # towel datagen with 1, 2, ... G local workers, one per GPU
+#   bash tools/gpu/scaling.sh datagen    # towel datagen with 1, 2, ... G local workers, one per GPU (+ Ray)
 #   bash tools/gpu/scaling.sh curve      # the first minutes' loss curve on all G GPUs against one GPU's
 #
 # Environment: GPUS (device counts, default "1 2 4 8" up to what nvidia-smi lists), MODELS (default "tssm rssm";
@@ -34,6 +34,10 @@ case ${1:-train} in
     for n in $COUNTS; do
       timeout 400 python3 benchmarks/datagen.py --config configs/datagen/towel.yaml --workers "$n" \
         --episodes $(( n * ${EPISODES:-256} )) --set episodes_per_segment="${SEGMENT:-128}" 2>&1 | json datagen
-    done ;;
+    done
+    if python3 -c "import ray" 2>/dev/null; then  # the Ray backend on this host: a task per segment, a GPU each
+      timeout 400 python3 benchmarks/datagen.py --config configs/datagen/towel.yaml --workers "$G" --backend ray \
+        --episodes $(( G * ${EPISODES:-256} )) --set episodes_per_segment="${SEGMENT:-128}" 2>&1 | json datagen-ray
+    fi ;;
   *) echo "usage: $0 train|datagen|curve" >&2; exit 2 ;;
 esac
