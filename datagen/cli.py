@@ -33,7 +33,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--producer", default=None, metavar="MODULE:FUNCTION",
                    help="segment producer (default: datagen.episodes:produce_segment, the simcloth episodes)")
     r.add_argument("--ray-address", default=None, help="Ray cluster address (default: RAY_ADDRESS or local)")
-    r.add_argument("--ray-num-gpus", type=float, default=None, help="GPUs per Ray task (default: 1 on a cluster with GPUs, else 0)")
+    r.add_argument("--ray-num-gpus", type=float, default=None,
+                   help="GPUs per Ray task (default: 1 on a cluster with GPUs, else 0)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     v = sub.add_parser("verify", help="recompute checksums and check schema, ranges and counts",

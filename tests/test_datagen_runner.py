@@ -216,9 +216,9 @@ def test_two_concurrent_runs_never_write_the_same_segment(tmp_path):
 
 
 def test_ray_backend_matches_local(tmp_path, monkeypatch):
-    ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'clothwm[ray]')")
     """On a local Ray instance that says it has two GPUs every segment's task is given one of them (a task that
     asks for none would see both, like every other task), and the dataset is byte-identical to a local run's."""
+    ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'clothwm[ray]')")
     monkeypatch.setenv("PYTHONPATH", ENV["PYTHONPATH"])  # Ray workers inherit it and import the fake producer
     log = tmp_path / "gpus.log"
     monkeypatch.setenv("FAKE_GPU_LOG", str(log))
