@@ -15,6 +15,7 @@ from clothwm.config import ConfigError
 from worldmodel import cli
 from worldmodel.config import ImageConfig, ModelConfig, load_config
 from worldmodel.models import abstract_model, build_model, param_table
+from worldmodel.tssm import UNROLL
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "worldmodel"
 
@@ -197,12 +198,13 @@ def test_context_broadcasts_across_candidates(tiny):
         _close(jax.tree.map(lambda x: x[j:j + 1], many), single)
 
 
-@pytest.mark.parametrize("stoch", ["gaussian", "categorical"])
-def test_tssm_cache_equals_recompute(stoch):
+@pytest.mark.parametrize("stoch,horizon", [("gaussian", 1), ("gaussian", UNROLL + 2), ("categorical", UNROLL)])
+def test_tssm_cache_equals_recompute(stoch, horizon):
+    """Cached imagination, unrolled (horizon <= UNROLL) or scanned, equals re-running the whole sequence."""
     cfg = load_config(CONFIGS / "tssm-tiny.yaml", [f"model.tssm.stoch={stoch}"]).model
     model = build_model(cfg, seed=2)
     images, actions, is_first = _inputs(seed=1, first_at=2)
-    fut = jax.random.uniform(jax.random.key(9), (B, 4, 4), minval=-1, maxval=1)
+    fut = jax.random.uniform(jax.random.key(9), (B, horizon, 4), minval=-1, maxval=1)
     key = jax.random.key(4)
     _, ctx = jax.jit(lambda i, a, f: model.observe(i, a, f))(images, actions, is_first)
     cached = jax.jit(lambda c, a, k: model.imagine(c, a, k))(ctx, fut, key)

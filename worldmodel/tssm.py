@@ -26,6 +26,10 @@ from worldmodel.config import ACTION_DIM, ModelConfig, TSSMConfig
 from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout, linear
 
 
+# Imagination horizons up to this run as an unrolled loop without preallocated caches (see TSSM.imagine).
+UNROLL = 4
+
+
 def sinusoid(pos, dim: int):
     """Sinusoidal position code (..., dim): sin block then cos block."""
     inv_freq = 1.0 / (10000.0 ** (jnp.arange(0, dim, 2, dtype=jnp.float32) / dim))
@@ -171,50 +175,81 @@ class TSSM(WorldModel):
         return post_states, prior_states, context
 
     def imagine(self, context, actions, key=None):
+        """Prior states for ``actions`` (B, K, 4) from a context: each imagined token attends to the observed
+        keys/values and to the imagined ones before it. Horizons up to ``UNROLL`` (planning: the default CEM
+        horizon is 1) run as a Python loop whose caches grow by concatenation; longer ones as a scan over
+        preallocated caches. Why two: for K = 1 the scan's zero-filled (B, K, heads, head_dim) caches and their
+        updates are most of the memory traffic of a CEM iteration apart from the matmuls."""
         t = self.cfg.tssm
         B, K = actions.shape[:2]
-        L, H, Dh = t.layers, t.heads, t.head_dim
         shared = context["k"].shape[0] == 1 and B != 1  # broadcast the observed history lazily
         if not shared:
             context = broadcast_context(context, B)
         ck, cv, valid = context["k"], context["v"], context["valid"]
         pos0 = jnp.broadcast_to(context["pos"], (B,))
         z0 = jnp.broadcast_to(context["stoch"], (B,) + context["stoch"].shape[1:])
-        scale = 1.0 / math.sqrt(Dh)
-        slots = jnp.arange(K)
+        scale = 1.0 / math.sqrt(t.head_dim)
+        m_ctx = valid[0][None, None, :] if shared else valid[:, None, :]
 
-        def step(carry, xs):
-            z, nk, nv = carry
-            a, eps, i = xs
+        def attend(li, q, kn, vn, ok):
+            """Attention of q (B, H, Dh) over the context and the imagined keys kn (B, n, H, Dh) where ok (n,)."""
+            if shared:
+                s_ctx = jnp.einsum("bhd,thd->bht", q, ck[0, li])
+            else:
+                s_ctx = jnp.einsum("bhd,bthd->bht", q, ck[:, li])
+            s_new = jnp.einsum("bhd,bthd->bht", q, kn)
+            scores = jnp.concatenate([jnp.where(m_ctx, s_ctx, -1e30),
+                                      jnp.where(ok[None, None], s_new, -1e30)], -1) * scale
+            probs = jax.nn.softmax(scores, -1)
+            p_ctx, p_new = probs[..., : ck.shape[2]], probs[..., ck.shape[2]:]
+            if shared:
+                attn = jnp.einsum("bht,thd->bhd", p_ctx, cv[0, li])
+            else:
+                attn = jnp.einsum("bht,bthd->bhd", p_ctx, cv[:, li])
+            return attn + jnp.einsum("bht,bthd->bhd", p_new, vn)
+
+        def step(z, a, eps, i, store):
+            """One imagined step; ``store(li, k, v)`` adds the step's key/value to layer li's cache and returns
+            (keys, values, which of them are visible)."""
             x = self._token(z, a, pos0 + i)
             for li, blk in enumerate(self.blocks):
                 q, k, v = blk.qkv(x)  # (B, H, Dh)
-                nk = nk.at[:, li, i].set(k)
-                nv = nv.at[:, li, i].set(v)
-                if shared:
-                    s_ctx = jnp.einsum("bhd,thd->bht", q, ck[0, li])
-                    m_ctx = valid[0][None, None, :]
-                else:
-                    s_ctx = jnp.einsum("bhd,bthd->bht", q, ck[:, li])
-                    m_ctx = valid[:, None, :]
-                s_new = jnp.einsum("bhd,bthd->bht", q, nk[:, li])
-                scores = jnp.concatenate([jnp.where(m_ctx, s_ctx, -1e30),
-                                          jnp.where((slots <= i)[None, None], s_new, -1e30)], -1) * scale
-                probs = jax.nn.softmax(scores, -1)
-                p_ctx, p_new = probs[..., : ck.shape[2]], probs[..., ck.shape[2]:]
-                if shared:
-                    attn = jnp.einsum("bht,thd->bhd", p_ctx, cv[0, li])
-                else:
-                    attn = jnp.einsum("bht,bthd->bhd", p_ctx, cv[:, li])
-                attn = attn + jnp.einsum("bht,bthd->bhd", p_new, nv[:, li])
-                x = blk.finish(x, attn, None)
+                x = blk.finish(x, attend(li, q, *store(li, k, v)), None)
             prior = self._stats(self.prior_net(x))
             z = dists.sample_with(prior, eps)
-            return (z, nk, nv), {"deter": x, "stoch": z, **prior}
+            return z, {"deter": x, "stoch": z, **prior}
 
-        buf = jnp.zeros((B, L, K, H, Dh))
         eps = self._noise(key, (K, B))
-        _, states = jax.lax.scan(step, (z0, buf, buf), (jnp.swapaxes(actions, 0, 1), eps, slots))
+        if K <= UNROLL:
+            keys, values = [[] for _ in self.blocks], [[] for _ in self.blocks]
+
+            def grow(li, k, v):
+                keys[li].append(k)
+                values[li].append(v)
+                return jnp.stack(keys[li], 1), jnp.stack(values[li], 1), jnp.ones(len(keys[li]), bool)
+
+            z, out = z0, []
+            for i in range(K):
+                z, o = step(z, actions[:, i], eps[i], i, grow)
+                out.append(o)
+            return jax.tree.map(lambda *xs: jnp.stack(xs, 1), *out)
+
+        slots = jnp.arange(K)
+
+        def body(carry, xs):
+            z, nk, nv = carry
+            a, e, i = xs
+            nk, nv = list(nk), list(nv)
+
+            def write(li, k, v):
+                nk[li], nv[li] = nk[li].at[:, i].set(k), nv[li].at[:, i].set(v)
+                return nk[li], nv[li], slots <= i
+
+            z, o = step(z, a, e, i, write)
+            return (z, tuple(nk), tuple(nv)), o
+
+        buf = tuple(jnp.zeros((B, K, t.heads, t.head_dim)) for _ in self.blocks)
+        _, states = jax.lax.scan(body, (z0, buf, buf), (jnp.swapaxes(actions, 0, 1), eps, slots))
         return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), states)
 
     def imagine_uncached(self, images, actions, is_first, future, key=None):
