@@ -178,8 +178,8 @@ class TSSM(WorldModel):
         """Prior states for ``actions`` (B, K, 4) from a context: each imagined token attends to the observed
         keys/values and to the imagined ones before it. Horizons up to ``UNROLL`` (planning: the default CEM
         horizon is 1) run as a Python loop whose caches grow by concatenation; longer ones as a scan over
-        preallocated caches. Why two: for K = 1 the scan's zero-filled (B, K, heads, head_dim) caches and their
-        updates are most of the memory traffic of a CEM iteration apart from the matmuls."""
+        preallocated caches. Why two: at the CEM's horizon 1 the scan's zero-filled (B, K, heads, head_dim) caches
+        and their updates are pure overhead (docs/benchmarks.md, planners)."""
         t = self.cfg.tssm
         B, K = actions.shape[:2]
         shared = context["k"].shape[0] == 1 and B != 1  # broadcast the observed history lazily
