@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from flax import nnx  # noqa: E402
 
 from worldmodel import data as wdata  # noqa: E402
 from worldmodel import parallel  # noqa: E402
@@ -97,7 +98,14 @@ def bench_imagine(name: str, candidates: int, horizon: int, observed: int, repea
     _, ctx = jax.jit(lambda i, a, f: model.observe(i, a, f))(b["images"], b["actions"], b["is_first"])
     acts = jax.random.uniform(jax.random.key(0), (candidates, horizon, 4), minval=-1, maxval=1)
     out = []
-    variants = [("cached", jax.jit(lambda c, a: model.reward(model.imagine(c, a, None)).sum(1)))]
+    graphdef, params = nnx.split(model)
+
+    @jax.jit
+    def cached(p, c, a):  # parameters as arguments, as the planner passes them (not folded in as constants)
+        m = nnx.merge(graphdef, p)
+        return m.reward(m.imagine(c, a, None)).sum(1)
+
+    variants = [("cached", lambda c, a: cached(params, c, a))]
     if uncached and name.startswith("tssm"):
         imgs = jnp.broadcast_to(b["images"], (candidates,) + b["images"].shape[1:])
         acts_obs = jnp.broadcast_to(b["actions"], (candidates,) + b["actions"].shape[1:])
