@@ -291,8 +291,8 @@ def test_coloured_launches_equal_the_serial_sweep():
 
 
 def test_simulator_kernels_compile_no_adjoints():
-    """Nothing differentiates through the Warp kernels, so none builds its adjoint (which doubled the compile
-    time of a fresh machine's first simulator step)."""
+    """Nothing differentiates through the Warp kernels, so none builds its adjoint (most of their compile time on
+    a fresh machine)."""
     from simcloth import cloth, raster, render
     kernels = [k for m in (cloth, render, raster) for k in vars(m).values() if isinstance(k, wp.Kernel)]
     kernels += [cloth._solve_kernel(1024), cloth._contact_kernel(1024), cloth._grid_kernel(1024)]
