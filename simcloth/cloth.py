@@ -85,6 +85,8 @@ class ClothConfig:
 
 
 FUSED_MAX_SHARED_BYTES = 160 * 1024  # "auto" fuses on a GPU up to this much shared memory per env (H100: 227 kB)
+# ... which holds this many particles' positions (12 bytes each; tiles come in multiples of 1,024): 13,312
+FUSED_MAX_CAPACITY = FUSED_MAX_SHARED_BYTES // 12 // 1024 * 1024
 ROW = wp.constant(16)  # hash buckets per row of cells along x: a row's neighbouring cells are neighbouring buckets
 
 
@@ -965,7 +967,7 @@ class ClothSolver:
         self.color_count = wp.array([c for _, c in self.colors], dtype=wp.int32, device=dev)
         # Fused substeps keep an env's positions in one block's shared memory (12 bytes a particle).
         cap = _tile_capacity(self.n)
-        fits = dev.is_cpu or 12 * cap <= FUSED_MAX_SHARED_BYTES
+        fits = dev.is_cpu or cap <= FUSED_MAX_CAPACITY
         self.fused = cfg.solver == "fused" or (cfg.solver == "auto" and fits)
         self.block_threads = 1 if dev.is_cpu else cfg.solver_threads  # per env in the fused kernels
         self._solve = _solve_kernel(cap) if self.fused else None

@@ -290,12 +290,19 @@ def test_coloured_launches_equal_the_serial_sweep():
     assert not np.array_equal(serial.numpy(), start)
 
 
+def _simulator_kernels(caps=(1024,)):
+    """Every Warp kernel of the simulator: the modules' own and the fused ones for each tile capacity."""
+    from simcloth import cloth, raster, render
+    kernels = [k for m in (cloth, render, raster) for k in vars(m).values() if isinstance(k, wp.Kernel)]
+    for cap in caps:
+        kernels += [cloth._solve_kernel(cap), cloth._contact_kernel(cap), cloth._grid_kernel(1024)]
+    return kernels
+
+
 def test_simulator_kernels_compile_no_adjoints():
     """Nothing differentiates through the Warp kernels, so none builds its adjoint (most of their compile time on
     a fresh machine)."""
-    from simcloth import cloth, raster, render
-    kernels = [k for m in (cloth, render, raster) for k in vars(m).values() if isinstance(k, wp.Kernel)]
-    kernels += [cloth._solve_kernel(1024), cloth._contact_kernel(1024), cloth._grid_kernel(1024)]
+    kernels = _simulator_kernels()
     assert len(kernels) > 10
     for k in kernels:
         assert k.options.get("enable_backward", k.module.options["enable_backward"]) is False, k.key
@@ -307,17 +314,13 @@ def test_kernels_compile_for_an_h100_without_one(tmp_path):
     exist there -- compiles for sm_90 ahead of time (NVRTC, no GPU needed), and the largest tile that
     ``solver: auto`` fuses stays within an H100's 227 kB of shared memory per block."""
     import json
-    from simcloth import cloth, raster, render
-    biggest = cloth.FUSED_MAX_SHARED_BYTES // 12 // 1024 * 1024
-    modules = {m.__name__: wp.get_module(m.__name__) for m in (cloth, render, raster)}
-    for cap in (1024, biggest):
-        for k in (cloth._solve_kernel(cap), cloth._contact_kernel(cap), cloth._grid_kernel(1024)):
-            modules[f"{k.key}_{cap}"] = k.module
+    from simcloth.cloth import FUSED_MAX_CAPACITY
+    modules = {k.module.name: k.module for k in _simulator_kernels((1024, FUSED_MAX_CAPACITY))}
     for name, module in modules.items():
         assert wp.compile_aot_module(module, arch=90, module_dir=tmp_path / name), name
     smem = {k: v for f in tmp_path.glob("*/*.meta") for k, v in json.loads(f.read_text()).items()}
     assert smem and not any("backward" in k for k in smem)
-    assert max(smem.values()) == 12 * biggest <= 227 * 1024
+    assert max(smem.values()) == 12 * FUSED_MAX_CAPACITY <= 227 * 1024
 
 
 def test_fused_solve_equals_the_split_launches():
