@@ -28,6 +28,7 @@ of ``settle_window`` control steps exceeded ``settle_speed`` for ``settle_steps`
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import warp as wp
@@ -36,6 +37,9 @@ from clothwm.config import check
 from simcloth.topology import SpringTable, color_constraints, particle_spacing, springs_rest
 
 wp.set_module_options({"enable_backward": False})  # nothing differentiates through them; adjoints cost compile time
+
+
+SOLVERS = ("auto", "resident", "fused", "split")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,8 +57,10 @@ class ClothConfig:
     self_collision_every: int = 1  # resolve cloth-cloth contacts every N-th substep (N > 1 trades accuracy for speed)
     self_collision_skin: float = 0.75  # neighbour-list margin in contact distances; lists rebuilt after a skin/2 move
     self_collision_neighbors: int = 64  # neighbour-list capacity per particle (overflow is counted: skin_stats)
-    solver: str = "auto"  # "fused": a substep in four launches, a block per env each; "split": a launch per pass
-    solver_threads: int = 256  # threads per env (one block) of the fused solve on a GPU
+    # "resident": a control step in one launch, an env's cloth in one block's shared memory; "fused": a substep in
+    # four such launches; "split": a launch per pass; "auto": resident on the CPU, fused on a GPU (docs/simcloth.md)
+    solver: str = "auto"
+    solver_threads: int = 256  # threads per env (one block) of the resident / fused kernels on a GPU
     separation_speed: float = 1.0  # m/s: cap on how fast contacts (cloth-cloth, fingers) push particles out
     mass_per_area: float = 3.125  # kg/m^2 -> a 0.4 m towel weighs 0.5 kg as in the benchmark
     settle_speed: float = 0.03  # m/s: at rest below this for settle_steps control steps (0.6 mm per control step)
@@ -80,13 +86,15 @@ class ClothConfig:
         check(self.self_collision_every >= 1, "self_collision_every", "must be >= 1")
         check(self.self_collision_skin > 0, "self_collision_skin", "must be > 0")
         check(self.self_collision_neighbors >= 1, "self_collision_neighbors", "must be >= 1")
-        check(self.solver in ("auto", "fused", "split"), "solver", f"must be auto, fused or split, got {self.solver!r}")
+        check(self.solver in SOLVERS, "solver", f"must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         check(self.solver_threads >= 1, "solver_threads", "must be >= 1")
 
 
-FUSED_MAX_SHARED_BYTES = 160 * 1024  # "auto" fuses on a GPU up to this much shared memory per env (H100: 227 kB)
-# ... which holds this many particles' positions (12 bytes each; tiles come in multiples of 1,024): 13,312
+FUSED_MAX_SHARED_BYTES = 160 * 1024  # shared memory the block kernels may use per env on a GPU (H100: 227 kB)
+# ... which holds this many particles' positions (12 bytes each; tiles come in multiples of 1,024): 13,312 for the
+# fused substep kernels, 6,144 for the resident control step (two positions a particle; + its 8 kB bucket scan)
 FUSED_MAX_CAPACITY = FUSED_MAX_SHARED_BYTES // 12 // 1024 * 1024
+RESIDENT_MAX_CAPACITY = FUSED_MAX_SHARED_BYTES // 24 // 1024 * 1024
 ROW = wp.constant(16)  # hash buckets per row of cells along x: a row's neighbouring cells are neighbouring buckets
 
 
@@ -198,7 +206,7 @@ def _grid_clear(stale: wp.array2d(dtype=wp.int32), parity: int, table: int, coun
 
 @wp.func
 def _count_into_bucket(
-    p: wp.array(dtype=wp.vec3),
+    q: wp.vec3,
     i: int,
     e: int,
     scale: wp.array(dtype=float),
@@ -209,8 +217,8 @@ def _count_into_bucket(
     slot: wp.array(dtype=wp.int32),
     count: wp.array(dtype=wp.int32),
 ):
-    """Counting sort, pass 1 for particle i of env e: its cell, bucket and place in the bucket."""
-    c = _cell_of(p[i], inv_cell / scale[e])
+    """Counting sort, pass 1 for particle i of env e at q: its cell, bucket and place in the bucket."""
+    c = _cell_of(q, inv_cell / scale[e])
     cell[i] = c
     k = _row_base(e, c[1], c[2], table) + (c[0] & (ROW - 1))
     key[i] = k
@@ -236,7 +244,7 @@ def _grid_count(
     e = i // n
     if stale[parity, e] == 0:
         return
-    _count_into_bucket(p, i, e, scale, inv_cell, table, cell, key, slot, count)
+    _count_into_bucket(p[i], i, e, scale, inv_cell, table, cell, key, slot, count)
 
 
 @wp.kernel
@@ -259,12 +267,57 @@ def _grid_scatter(
 SCAN_CHUNK = 1024  # buckets per tile of the fused bucket scan (8 kB of shared memory: the tile and its scan)
 
 
+def _sort_func(chunk: int):
+    """Counting sort of env e's n particles (positions ``p[e * n + li - off]``) into its ``table`` buckets (a
+    multiple of ``chunk``) by the threads of one block: clear, count, exclusive scan (in tiles of ``chunk``
+    buckets) and scatter, with block barriers (``sync``: any shared tile) between them. Writes what _grid_clear ..
+    _grid_scatter do."""
+
+    @wp.func
+    def sort_env(
+        e: int,
+        lane: int,
+        p: Any,
+        off: int,
+        scale: wp.array(dtype=float),
+        inv_cell: float,
+        n: int,
+        table: int,
+        sync: Any,
+        cell: wp.array(dtype=wp.vec3i),
+        key: wp.array(dtype=wp.int32),
+        slot: wp.array(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        start: wp.array(dtype=wp.int32),
+        items: wp.array(dtype=wp.int32),
+    ):
+        bd = wp.block_dim()
+        base = e * table
+        for b in range(lane, table, bd):
+            count[base + b] = 0
+        wp.tile_scatter_masked(sync, 0, sync[0], False)  # barrier: the block's global writes are visible after it
+        for li in range(lane, n, bd):
+            i = e * n + li
+            _count_into_bucket(p[i - off], i, e, scale, inv_cell, table, cell, key, slot, count)
+        wp.tile_scatter_masked(sync, 0, sync[0], False)
+        carry = e * n  # items of the envs before this one (each env has n): the global scan's offset
+        for o in range(0, table, chunk):
+            t = wp.tile_load(count, shape=chunk, offset=base + o)
+            wp.tile_store(start, wp.tile_scan_exclusive(t) + wp.tile_full(chunk, carry, dtype=wp.int32), offset=base + o)
+            carry += wp.tile_sum(t)[0]
+        wp.tile_scatter_masked(sync, 0, sync[0], False)
+        for li in range(lane, n, bd):
+            i = e * n + li
+            items[start[key[i]] + slot[i]] = i
+
+    return sort_env
+
+
 def _grid_kernel(chunk: int):
-    """Counting sort of a stale env's n particles into its ``table`` buckets (a multiple of ``chunk``) in one
-    launch, a thread block per env: clear, count, exclusive scan (in tiles of ``chunk`` buckets) and scatter, with
-    block barriers between them.
-    Envs that are not stale return at once, so the cost follows the rebuilds, not the batch (the split form
-    clears and scans every env's table on every contact substep). Writes what _grid_clear .. _grid_scatter do."""
+    """The counting sort of every stale env in one launch, a thread block per env (see _sort_func). Envs that are
+    not stale return at once, so the cost follows the rebuilds, not the batch (the split form clears and scans
+    every env's table on every contact substep)."""
+    sort_env = _sort_func(chunk)
 
     @wp.kernel(module="unique", enable_backward=False)
     def grid(
@@ -285,27 +338,99 @@ def _grid_kernel(chunk: int):
         e, lane = wp.tid()
         if stale[parity, e] == 0:  # the same for the whole block
             return
-        bd = wp.block_dim()
         sync = wp.tile_zeros(shape=1, dtype=wp.int32, storage="shared")  # only for barriers
-        base = e * table
-        for b in range(lane, table, bd):
-            count[base + b] = 0
-        wp.tile_scatter_masked(sync, 0, 0, False)  # barrier: the block's global writes are visible after it
-        for li in range(lane, n, bd):
-            _count_into_bucket(p, e * n + li, e, scale, inv_cell, table, cell, key, slot, count)
-        wp.tile_scatter_masked(sync, 0, 0, False)
-        carry = e * n  # items of the envs before this one (each env has n): the global scan's offset
-        for off in range(0, table, chunk):
-            t = wp.tile_load(count, shape=chunk, offset=base + off)
-            wp.tile_store(start, wp.tile_scan_exclusive(t) + wp.tile_full(chunk, carry, dtype=wp.int32),
-                          offset=base + off)
-            carry += wp.tile_sum(t)[0]
-        wp.tile_scatter_masked(sync, 0, 0, False)
-        for li in range(lane, n, bd):
-            i = e * n + li
-            items[start[key[i]] + slot[i]] = i
+        sort_env(e, lane, p, 0, scale, inv_cell, n, table, sync, cell, key, slot, count, start, items)
 
     return grid
+
+
+@wp.func
+def _build_row(
+    i: int,
+    e: int,
+    li: int,
+    p: Any,
+    off: int,
+    rest_pos: wp.array(dtype=wp.vec3),
+    scale: wp.array(dtype=float),
+    cell: wp.array(dtype=wp.vec3i),
+    items: wp.array(dtype=wp.int32),
+    start: wp.array(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+    table: int,
+    thickness: float,
+    reach: float,
+    layer_dz: float,
+    x_build: wp.array(dtype=wp.vec3),
+    nbr: wp.array2d(dtype=wp.int32),
+    nbr_count: wp.array(dtype=wp.int32),
+    rebuilds: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+    peak: wp.array(dtype=wp.int32),
+):
+    """Row i (particle li of env e, at ``p[i - off]``) of the neighbour list: every j within ``reach`` (= h + skin)
+    that may touch i, in increasing j.
+
+    Each thread writes only its own row, and a row's content and order depend only on positions, so the list is
+    deterministic on every device. A full row keeps its lowest ids and counts the particle in ``overflow``.
+    """
+    if li == 0:
+        wp.atomic_add(rebuilds, e, 1)
+    s_e = scale[e]
+    h = thickness * s_e
+    r2 = reach * s_e * reach * s_e
+    cap = nbr.shape[1]
+    pi = p[i - off]
+    c = cell[i]
+    cnt = int(0)
+    lost = int(0)
+    for row in range(9):
+        cy = c[1] + row % 3 - 1
+        cz = c[2] + row // 3 - 1
+        base = _row_base(e, cy, cz, table)
+        lo = (c[0] - 1) & (ROW - 1)
+        hi = lo + 2  # the row's buckets lo..hi, wrapping past ROW - 1 to 0..hi - ROW
+        for part in range(2):
+            a = lo
+            b = wp.min(hi, ROW - 1)
+            if part == 1:
+                a = 0
+                b = hi - ROW
+            if b < a:
+                continue
+            for s in range(start[base + a], start[base + b] + count[base + b]):
+                j = items[s]
+                cj = cell[j]
+                # skip i itself and particles of other cells that share these buckets (hash collisions): each
+                # candidate is then seen exactly once
+                if j == i or cj[1] != cy or cj[2] != cz or wp.abs(cj[0] - c[0]) > 1:
+                    continue
+                d = pi - p[j - off]
+                if wp.dot(d, d) >= r2:  # (Warp's `or` does not short-circuit: test the cheap part first)
+                    continue
+                if not _may_touch(rest_pos, li, j - (i - li), s_e, h, layer_dz):
+                    continue
+                k = cnt
+                if cnt == cap:
+                    lost = 1
+                    if j > nbr[i, cap - 1]:
+                        continue
+                    k = cap - 1  # drop the largest id for j
+                else:
+                    cnt += 1
+                while k > 0:  # insertion sort: keep the row in increasing j
+                    if nbr[i, k - 1] < j:
+                        break
+                    nbr[i, k] = nbr[i, k - 1]
+                    k -= 1
+                nbr[i, k] = j
+    nbr_count[i] = cnt
+    x_build[i] = pi
+    wp.atomic_max(peak, e, cnt)
+    if lost != 0:
+        wp.atomic_add(overflow, e, 1)
+
+
 
 
 @wp.kernel
@@ -331,71 +456,13 @@ def _skin_build(
     overflow: wp.array(dtype=wp.int32),
     peak: wp.array(dtype=wp.int32),
 ):
-    """Row i of the neighbour list: every j within ``reach`` (= h + skin) that may touch i, in increasing j.
-
-    Each thread writes only its own row, and a row's content and order depend only on positions, so the list is
-    deterministic on every device. A full row keeps its lowest ids and counts the particle in ``overflow``.
-    """
+    """The neighbour lists of the stale envs, a thread per row (see _build_row)."""
     i = wp.tid()
     e = i // n
-    li = i - e * n
     if stale[parity, e] == 0:
         return
-    if li == 0:
-        wp.atomic_add(rebuilds, e, 1)
-    s_e = scale[e]
-    h = thickness * s_e
-    r2 = reach * s_e * reach * s_e
-    cap = nbr.shape[1]
-    pi = p[i]
-    c = cell[i]
-    cnt = int(0)
-    lost = int(0)
-    for row in range(9):
-        cy = c[1] + row % 3 - 1
-        cz = c[2] + row // 3 - 1
-        base = _row_base(e, cy, cz, table)
-        lo = (c[0] - 1) & (ROW - 1)
-        hi = lo + 2  # the row's buckets lo..hi, wrapping past ROW - 1 to 0..hi - ROW
-        for part in range(2):
-            a = lo
-            b = wp.min(hi, ROW - 1)
-            if part == 1:
-                a = 0
-                b = hi - ROW
-            if b < a:
-                continue
-            for s in range(start[base + a], start[base + b] + count[base + b]):
-                j = items[s]
-                cj = cell[j]
-                # skip i itself and particles of other cells that share these buckets (hash collisions): each
-                # candidate is then seen exactly once
-                if j == i or cj[1] != cy or cj[2] != cz or wp.abs(cj[0] - c[0]) > 1:
-                    continue
-                d = pi - p[j]
-                if wp.dot(d, d) >= r2:  # (Warp's `or` does not short-circuit: test the cheap part first)
-                    continue
-                if not _may_touch(rest_pos, li, j - e * n, s_e, h, layer_dz):
-                    continue
-                k = cnt
-                if cnt == cap:
-                    lost = 1
-                    if j > nbr[i, cap - 1]:
-                        continue
-                    k = cap - 1  # drop the largest id for j
-                else:
-                    cnt += 1
-                while k > 0:  # insertion sort: keep the row in increasing j
-                    if nbr[i, k - 1] < j:
-                        break
-                    nbr[i, k] = nbr[i, k - 1]
-                    k -= 1
-                nbr[i, k] = j
-    nbr_count[i] = cnt
-    x_build[i] = pi
-    wp.atomic_max(peak, e, cnt)
-    if lost != 0:
-        wp.atomic_add(overflow, e, 1)
+    _build_row(i, e, i - e * n, p, 0, rest_pos, scale, cell, items, start, count, table, thickness, reach, layer_dz,
+               x_build, nbr, nbr_count, rebuilds, overflow, peak)
 
 
 @wp.func
@@ -621,8 +688,9 @@ def _solve_kernel(cap: int):
 def _contact(
     i: int,
     e: int,
-    x: wp.array(dtype=wp.vec3),
-    p: wp.array(dtype=wp.vec3),
+    x: Any,
+    p: Any,
+    off: int,
     scale: wp.array(dtype=float),
     table_mu: wp.array(dtype=float),
     self_mu: wp.array(dtype=float),
@@ -639,26 +707,29 @@ def _contact(
     max_push: float,
 ):
     """Free particle i's position after its contacts: cloth-cloth (neighbour list), gripper fingers (one-way),
-    table with friction; and its number of cloth-cloth contacts (0 on substeps that do not resolve them)."""
-    pi = p[i]
+    table with friction; and its number of cloth-cloth contacts (0 on substeps that do not resolve them).
+    Particle j's positions are ``x[j - off]`` (start of the substep) and ``p[j - off]`` (predicted)."""
+    pi = p[i - off]
+    xi = x[i - off]
     s_e = scale[e]
     touching = int(0)
     h = thickness * s_e
     if self_collision != 0:
         push = wp.vec3(0.0)
         ncontact = float(0.0)
-        disp_i = p[i] - x[i]
+        disp_i = pi - xi
         # the list holds every partner that may touch i (static filter applied) within h + skin
         for slot in range(nbr_count[i]):
             j = nbr[i, slot]
-            d = p[i] - p[j]
+            pj = p[j - off]
+            d = pi - pj
             dist = wp.length(d)
             if dist < h and dist > 1.0e-9:
                 nrm = d / dist
                 pen = h - dist
                 push = push + nrm * (0.5 * pen)
                 # friction: damp the relative tangential motion over this substep
-                rel = disp_i - (p[j] - x[j])
+                rel = disp_i - (pj - x[j - off])
                 tang = rel - nrm * wp.dot(rel, nrm)
                 tl = wp.length(tang)
                 if tl > 1.0e-12:
@@ -698,15 +769,15 @@ def _contact(
     if pi[2] < floor:
         pen = floor - pi[2]
         pi = wp.vec3(pi[0], pi[1], floor)
-        dx = pi[0] - x[i][0]
-        dy = pi[1] - x[i][1]
+        dx = pi[0] - xi[0]
+        dy = pi[1] - xi[1]
         tl = wp.sqrt(dx * dx + dy * dy)
         mu = table_mu[e]
         if tl < mu * pen:
-            pi = wp.vec3(x[i][0], x[i][1], floor)
+            pi = wp.vec3(xi[0], xi[1], floor)
         elif tl > 1.0e-12:
             f = 1.0 - mu * pen / tl
-            pi = wp.vec3(x[i][0] + dx * f, x[i][1] + dy * f, floor)
+            pi = wp.vec3(xi[0] + dx * f, xi[1] + dy * f, floor)
     return pi, touching
 
 
@@ -741,7 +812,7 @@ def _collide(
         p_out[i] = p[i]
         contacts[i] = 0
         return
-    pi, touching = _contact(i, e, x, p, scale, table_mu, self_mu, fingers_on, tip, gap, finger_half, nbr, nbr_count,
+    pi, touching = _contact(i, e, x, p, 0, scale, table_mu, self_mu, fingers_on, tip, gap, finger_half, nbr, nbr_count,
                             self_collision, k, a, thickness, max_push)
     p_out[i] = pi
     contacts[i] = touching
@@ -789,7 +860,7 @@ def _contact_kernel(cap: int):
             if attached[i] != 0:
                 q[li] = p[i]
             else:
-                pi, touching = _contact(i, e, x, p, scale, table_mu, self_mu, fingers_on, tip, gap, finger_half, nbr,
+                pi, touching = _contact(i, e, x, p, 0, scale, table_mu, self_mu, fingers_on, tip, gap, finger_half, nbr,
                                         nbr_count, self_collision, k, a, thickness, max_push)
                 q[li] = pi
         wp.tile_scatter_masked(q, 0, wp.vec3(0.0), False)  # a barrier: writes nothing
@@ -799,6 +870,171 @@ def _contact_kernel(cap: int):
             x[i] = q[li]
 
     return contact
+
+
+def _resident_blocks(cap: int) -> int:
+    """Thread blocks of the resident kernel one multiprocessor should hold: 2 where two tiles fit its 227 kB of
+    shared memory (up to 4,096 particles), else 1. Unbounded, the compiler gives the kernel 183 registers per thread
+    (sm_90), so only one 256-thread block would run per multiprocessor and it would idle at each of the ~25 block
+    barriers of a substep; for two it caps them at 128 (160 bytes spilled)."""
+    return 2 if 2 * (24 * cap + 32) <= 227 * 1024 else 1
+
+
+def _resident_kernel(cap: int, chunk: int, threads: int):
+    """A whole control step in one launch, a thread block per env: the env's positions at the start of the substep
+    and predicted (2 x n <= ``cap``) stay in shared memory through all its substeps -- predict, constraint sweep,
+    tether, skin check, list rebuild (_sort_func, _build_row), contacts, update -- and only the velocities (each
+    thread its own particles), the new contact positions between the Jacobi pass's barrier and the update, and
+    the neighbour lists go through global memory. The same arithmetic in the same order as the fused and split
+    substeps, so results are identical. ``force``: rebuild the lists at the first substep (the positions changed
+    since they were built).
+
+    On a GPU the block has ``threads`` threads, and the kernel is compiled for two blocks per multiprocessor where
+    their shared memory fits (see _resident_blocks)."""
+    sort_env = _sort_func(chunk)
+
+    @wp.kernel(module="unique", enable_backward=False, launch_bounds=(threads, _resident_blocks(cap)))
+    def step(
+        x: wp.array(dtype=wp.vec3),
+        v: wp.array(dtype=wp.vec3),
+        frozen: wp.array(dtype=wp.int32),
+        attached: wp.array(dtype=wp.int32),
+        attach_offset: wp.array(dtype=wp.vec3),
+        tip: wp.array2d(dtype=wp.vec3),
+        gap: wp.array2d(dtype=float),
+        k: int,
+        moving: int,
+        substeps: int,
+        dt: float,
+        gravity: float,
+        damping: float,
+        max_speed: float,
+        ci: wp.array(dtype=wp.int32),
+        cj: wp.array(dtype=wp.int32),
+        crest: wp.array(dtype=float),
+        ckind: wp.array(dtype=wp.int32),
+        color_first: wp.array(dtype=wp.int32),
+        color_count: wp.array(dtype=wp.int32),
+        scale: wp.array(dtype=float),
+        inv_mass: wp.array(dtype=float),
+        stretch_alpha: wp.array(dtype=float),
+        bend_alpha: wp.array(dtype=float),
+        inv_dt2: float,
+        anchor: wp.array(dtype=wp.int32),
+        geodesic: wp.array2d(dtype=wp.float16),
+        table_mu: wp.array(dtype=float),
+        self_mu: wp.array(dtype=float),
+        fingers_on: wp.array(dtype=wp.int32),
+        finger_half: wp.vec3,
+        self_collision: int,
+        every: int,
+        force: int,
+        rest_pos: wp.array(dtype=wp.vec3),
+        half_skin: float,
+        inv_cell: float,
+        table: int,
+        thickness: float,
+        reach: float,
+        layer_dz: float,
+        max_push: float,
+        inv_dt: float,
+        n: int,
+        cell: wp.array(dtype=wp.vec3i),
+        key: wp.array(dtype=wp.int32),
+        slot: wp.array(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        start: wp.array(dtype=wp.int32),
+        items: wp.array(dtype=wp.int32),
+        x_build: wp.array(dtype=wp.vec3),
+        nbr: wp.array2d(dtype=wp.int32),
+        nbr_count: wp.array(dtype=wp.int32),
+        rebuilds: wp.array(dtype=wp.int32),
+        overflow: wp.array(dtype=wp.int32),
+        peak: wp.array(dtype=wp.int32),
+        p_out: wp.array(dtype=wp.vec3),
+    ):
+        e, lane = wp.tid()
+        bd = wp.block_dim()
+        base = e * n
+        if frozen[e] != 0:  # the same for the whole block, so no thread misses a barrier below
+            for li in range(lane, n, bd):
+                v[base + li] = wp.vec3(0.0)
+            return
+        xs = wp.tile_zeros(shape=cap, dtype=wp.vec3, storage="shared")
+        ps = wp.tile_zeros(shape=cap, dtype=wp.vec3, storage="shared")
+        flag = wp.tile_zeros(shape=1, dtype=wp.int32, storage="shared")  # "rebuild now", and the barriers' tile
+        for li in range(lane, n, bd):
+            xs[li] = x[base + li]
+        s_e = scale[e]
+        w = inv_mass[e]
+        sa = stretch_alpha[e]
+        ba = bend_alpha[e]
+        la = anchor[e]
+        for s in range(substeps):
+            a = float(1.0)
+            if moving != 0:
+                a = float(s + 1) / float(substeps)
+            grid_now = int(0)
+            if self_collision != 0 and s % every == 0:
+                grid_now = 1
+            held = _lerp_tip(tip, e, k, a)
+            for li in range(lane, n, bd):
+                i = base + li
+                if attached[i] != 0:
+                    ps[li] = held + attach_offset[i]
+                else:
+                    ps[li] = _predicted(xs[li], v[i], dt, gravity, damping, max_speed)
+            if lane == 0:
+                flag[0] = 0
+                if s == 0:
+                    flag[0] = force
+            wp.tile_scatter_masked(flag, 0, 0, False)  # a barrier: writes nothing
+            for col in range(color_first.shape[0]):
+                for c in range(color_first[col] + lane, color_first[col] + color_count[col], bd):
+                    li = ci[c]
+                    lj = cj[c]
+                    wi, wj, alpha = _constraint_terms(c, base + li, base + lj, ckind, attached, w, sa, ba)
+                    si, sj = _xpbd_shift(ps[li], ps[lj], wi, wj, alpha, crest[c] * s_e, inv_dt2)
+                    ps[li] = ps[li] - si
+                    ps[lj] = ps[lj] + sj
+                wp.tile_scatter_masked(flag, 0, 0, False)
+            pa = wp.vec3(0.0)
+            if la < n:
+                pa = ps[la]
+            wp.tile_scatter_masked(flag, 0, 0, False)  # every thread has the anchor before any writes
+            for li in range(lane, n, bd):
+                i = base + li
+                pi = ps[li]
+                if la < n and attached[i] == 0:
+                    pi = _tethered(pi, pa, float(geodesic[la, li]) * s_e)
+                    ps[li] = pi
+                if grid_now != 0:
+                    if wp.length(pi - x_build[i]) > half_skin * s_e:
+                        flag[0] = 1
+            wp.tile_scatter_masked(flag, 0, 0, False)
+            if grid_now != 0 and flag[0] != 0:  # the same for the whole block
+                sort_env(e, lane, ps, base, scale, inv_cell, n, table, flag, cell, key, slot, count, start, items)
+                wp.tile_scatter_masked(flag, 0, 0, False)
+                for li in range(lane, n, bd):
+                    _build_row(base + li, e, li, ps, base, rest_pos, scale, cell, items, start, count, table,
+                               thickness, reach, layer_dz, x_build, nbr, nbr_count, rebuilds, overflow, peak)
+            for li in range(lane, n, bd):
+                i = base + li
+                pi = ps[li]
+                if attached[i] == 0:
+                    pi, touching = _contact(i, e, xs, ps, base, scale, table_mu, self_mu, fingers_on, tip, gap,
+                                            finger_half, nbr, nbr_count, grid_now, k, a, thickness, max_push)
+                p_out[i] = pi
+            wp.tile_scatter_masked(flag, 0, 0, False)  # all reads of the substep's positions done
+            for li in range(lane, n, bd):
+                i = base + li
+                pi = p_out[i]
+                v[i] = (pi - xs[li]) * inv_dt
+                xs[li] = pi
+        for li in range(lane, n, bd):
+            x[base + li] = xs[li]
+
+    return step
 
 
 @wp.kernel
@@ -933,6 +1169,20 @@ def _settle(
         frozen[e] = 1
 
 
+def _solver_mode(solver: str, cap: int, cpu: bool) -> str:
+    """The solver a ``ClothConfig.solver`` means for a tile of ``cap`` particles. "auto": on the CPU the resident
+    step (the fewest launches: measured 0-40 % faster than fused, docs/benchmarks.md); on a GPU the fused substeps
+    where the tile fits a block, else split. An explicit block solver whose tile cannot fit a GPU block is an error
+    (the launch would fail with an unhelpful message)."""
+    limit = {"resident": RESIDENT_MAX_CAPACITY, "fused": FUSED_MAX_CAPACITY}
+    if solver == "auto":
+        return "resident" if cpu else "fused" if cap <= FUSED_MAX_CAPACITY else "split"
+    if solver in limit and not cpu and cap > limit[solver]:
+        raise ValueError(f"cloth.solver: {solver!r} holds at most {limit[solver]} particles per env in a GPU block's "
+                         f"shared memory, this mesh needs a tile of {cap}; 'split' has no limit")
+    return solver
+
+
 class ClothSolver:
     """Cloth of ``num_envs`` envs sharing ``springs``; ``simulate`` runs one primitive along a gripper trajectory."""
 
@@ -965,13 +1215,12 @@ class ClothSolver:
         cons, self.colors = color_constraints(springs)
         self.color_first = wp.array([f for f, _ in self.colors], dtype=wp.int32, device=dev)
         self.color_count = wp.array([c for _, c in self.colors], dtype=wp.int32, device=dev)
-        # Fused substeps keep an env's positions in one block's shared memory (12 bytes a particle).
+        # The block kernels keep an env's positions in one block's shared memory.
         cap = _tile_capacity(self.n)
-        fits = dev.is_cpu or cap <= FUSED_MAX_CAPACITY
-        self.fused = cfg.solver == "fused" or (cfg.solver == "auto" and fits)
-        self.block_threads = 1 if dev.is_cpu else cfg.solver_threads  # per env in the fused kernels
-        self._solve = _solve_kernel(cap) if self.fused else None
-        self._contact = _contact_kernel(cap) if self.fused else None
+        self.mode = _solver_mode(cfg.solver, cap, dev.is_cpu)
+        self.block_threads = 1 if dev.is_cpu else cfg.solver_threads  # per env in the block kernels
+        self._solve = _solve_kernel(cap) if self.mode == "fused" else None
+        self._contact = _contact_kernel(cap) if self.mode == "fused" else None
         self.ci = wp.array(cons[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
         self.cj = wp.array(cons[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
         self.ckind = wp.array(cons[:, 2].astype(np.int32), dtype=wp.int32, device=dev)
@@ -992,7 +1241,9 @@ class ClothSolver:
         # Self-collision neighbour (Verlet) lists, built from a per-env hash of cells of size h + skin: a table of
         # a power of two >= 2N buckets per env, filled by a counting sort. Buffers are 1 long when unused.
         self.table = 1 << max(6, int(np.ceil(np.log2(4 * self.n))))
-        self._grid = _grid_kernel(min(SCAN_CHUNK, self.table)) if self.fused and cfg.self_collision else None
+        chunk = min(SCAN_CHUNK, self.table)
+        self._grid = _grid_kernel(chunk) if self.mode == "fused" and cfg.self_collision else None
+        self._step = _resident_kernel(cap, chunk, self.block_threads) if self.mode == "resident" else None
         sc = cfg.self_collision
         ms, tb = (m, num_envs * self.table) if sc else (1, 1)
         self.skin = cfg.self_collision_skin * self.thickness
@@ -1024,7 +1275,7 @@ class ClothSolver:
         reach = (1.0 + cfg.self_collision_skin) * self.thickness
         check = wp.launch(_skin_check, dim=m, inputs=[p, self.x_build, frozen, scale, n, 0.5 * self.skin, parity],
                           outputs=[self.stale], **rec)
-        if self.fused:
+        if self.mode == "fused":
             threads = self.block_threads
             sort = [wp.launch(self._grid, dim=(self.num_envs, threads), block_dim=threads,
                               inputs=[p, self.stale, parity, scale, 1.0 / reach, n, self.table],
@@ -1059,46 +1310,44 @@ class ClothSolver:
         for run in rebuild:
             run()
 
-    def simulate(
-        self,
-        x: wp.array,
-        v: wp.array,
-        params: dict[str, wp.array],
-        tip: wp.array,
-        gap: wp.array,
-        hold: wp.array,
-        active: wp.array,
-        attach_index: wp.array,
-        fingers_on: wp.array,
-        frozen: wp.array,
-        steps: wp.array,
-        grasped: wp.array,
-        on_step=None,
-    ) -> None:
-        """Advance ``x``/``v`` in place through one primitive; ``frozen``/``steps``/``grasped`` are (E,) outputs.
+    def _resident_step(self, x, v, pr, tip, gap, fingers_on, frozen, rec):
+        """``advance(k, moving)``: the cloth through control step k -- the jaw moves from trajectory sample k - 1 to
+        k, or (``moving`` False) holds at k -- in one launch of the resident kernel."""
+        cfg, n, threads = self.cfg, self.n, self.block_threads
+        sub_dt = self.control_dt / cfg.substeps
+        reach = (1.0 + cfg.self_collision_skin) * self.thickness
+        step = wp.launch(self._step, dim=(self.num_envs, threads), block_dim=threads, inputs=[
+            x, v, frozen, self.attached, self.attach_offset, tip, gap, 0, 0, cfg.substeps, sub_dt, cfg.gravity,
+            cfg.damping, cfg.max_speed, self.ci, self.cj, self.crest, self.ckind, self.color_first, self.color_count,
+            pr["scale"], pr["inv_mass"], pr["stretch_alpha"], pr["bend_alpha"], 1.0 / (sub_dt * sub_dt), self.anchor,
+            self.geodesic, pr["table_mu"], pr["self_mu"], fingers_on, self.finger_half, int(cfg.self_collision),
+            cfg.self_collision_every, 0, self.rest_pos, 0.5 * self.skin, 1.0 / reach, self.table, self.thickness,
+            reach, self.layer_dz, cfg.separation_speed * sub_dt, 1.0 / sub_dt, n, self.grid_cell, self.grid_key,
+            self.grid_slot, self.grid_count, self.grid_start, self.grid_items, self.x_build, self.nbr, self.nbr_count,
+            self.rebuilds, self.overflow, self.peak], outputs=[self.p2], **rec)
 
-        ``frozen`` must come in zeroed (or 1 for envs to leave untouched). ``params`` holds per-env arrays
-        ``scale``, ``inv_mass``, ``stretch_alpha``, ``bend_alpha``, ``table_mu``, ``self_mu``. The trajectory
-        arrays are (E, T): finger tip, jaw gap, holding and active flags (see simcloth.gripper).
-        ``on_step(k)``, if given, is called after every control step k (used to record video frames).
-        """
+        first = True
+
+        def advance(k: int, moving: bool) -> None:
+            nonlocal first
+            step.set_param_by_name("k", k)
+            step.set_param_by_name("moving", int(moving))
+            step.set_param_by_name("force", int(first))  # positions changed since the last call: rebuild the lists
+            step.launch()
+            first = False
+
+        return advance
+
+    def _substeps(self, x, v, pr, tip, gap, fingers_on, frozen, rec):
+        """``advance(k, moving)`` as :meth:`_resident_step`, in a few launches per substep (fused or split)."""
         cfg, n, dev, num_envs = self.cfg, self.n, self.device, self.num_envs
         m = num_envs * n
         sub_dt = self.control_dt / cfg.substeps
         inv_dt2 = 1.0 / (sub_dt * sub_dt)
         h = self.thickness
-        for arr in (self.attached, self.calm, self.since, self.max_speed_env, grasped):
-            arr.zero_()
-        self.anchor.fill_(n)
-        traj_len = tip.shape[1]
-        pr = params
-        # Launches are recorded once per call and relaunched with new scalars: Python launch overhead dominates
-        # small CPU batches otherwise.
-        rec = dict(device=dev, record_cmd=True)
-        grasp = wp.launch(_grasp, dim=m, inputs=[x, hold, tip, gap, attach_index, frozen, self.grasp_half, n, 0],
-                          outputs=[self.attached, self.attach_offset, grasped, self.anchor], **rec)
+        fused = self.mode == "fused"
         threads = self.block_threads
-        if self.fused:
+        if fused:
             solve = wp.launch(self._solve, dim=(num_envs, threads), block_dim=threads, inputs=[
                 x, v, frozen, self.attached, self.attach_offset, tip, 0, 0.0, sub_dt, cfg.gravity, cfg.damping,
                 cfg.max_speed, self.ci, self.cj, self.crest, self.ckind, self.color_first, self.color_count,
@@ -1126,7 +1375,7 @@ class ClothSolver:
         contact_args = [pr["scale"], pr["table_mu"], pr["self_mu"], fingers_on, tip, gap, self.finger_half, self.nbr,
                         self.nbr_count, int(use_grid)]
         push = cfg.separation_speed * sub_dt
-        if self.fused:
+        if fused:
             collide = wp.launch(self._contact, dim=(num_envs, threads), block_dim=threads, outputs=[v], inputs=[
                 x, self.p, self.attached, frozen, *contact_args, 0, 0.0, h, push, 1.0 / sub_dt, n], **rec)
             contact_passes = [collide]
@@ -1135,36 +1384,78 @@ class ClothSolver:
                                                          push], outputs=[self.p2, self.contacts], **rec)
             update = wp.launch(_update, dim=m, inputs=[x, self.p2, frozen, n, 1.0 / sub_dt], outputs=[v], **rec)
             contact_passes = [collide, update]
-        w = cfg.settle_window
-        motion = wp.launch(_motion, dim=m, inputs=[x, active, 0, w, frozen, self.since, n, 1.0 / (w * self.control_dt)],
-                           outputs=[self.x_start, self.max_speed_env], **rec)
-        settle = wp.launch(_settle, dim=num_envs, inputs=[active, 0, w, cfg.settle_speed, cfg.settle_steps,
-                                                          cfg.max_settle_steps, self.max_speed_env],
-                           outputs=[self.calm, self.since, frozen, steps], **rec)
-        wp.copy(self.x_start, x)  # step 0 starts a settle window (or the primitive)
         checks = 0  # skin checks so far: selects the parity of the staleness flags
-        for k in range(traj_len + cfg.max_settle_steps):
-            kk = min(k, traj_len - 1)
-            if k < traj_len:
-                grasp.set_param_by_name("k", kk)
-                grasp.launch()
+
+        def advance(k: int, moving: bool) -> None:
+            nonlocal checks
             for s in range(cfg.substeps):
-                a = float(s + 1) / cfg.substeps if k < traj_len else 1.0
+                a = float(s + 1) / cfg.substeps if moving else 1.0
                 grid_now = use_grid and s % cfg.self_collision_every == 0
                 for cmd in (solve_passes[0], collide):
-                    cmd.set_param_by_name("k", kk)
+                    cmd.set_param_by_name("k", k)
                     cmd.set_param_by_name("a", a)
-                if self.fused:
+                if fused:
                     solve.set_param_by_name("parity", checks % 2)
                     solve.set_param_by_name("check", int(grid_now))
                 for cmd in solve_passes:
                     cmd.launch()
                 if grid_now:
-                    self._run_skin(skin[checks % 2], checks % 2, checked=self.fused)
+                    self._run_skin(skin[checks % 2], checks % 2, checked=fused)
                     checks += 1
                 collide.set_param_by_name("self_collision", int(grid_now))
                 for cmd in contact_passes:
                     cmd.launch()
+
+        return advance
+
+    def simulate(
+        self,
+        x: wp.array,
+        v: wp.array,
+        params: dict[str, wp.array],
+        tip: wp.array,
+        gap: wp.array,
+        hold: wp.array,
+        active: wp.array,
+        attach_index: wp.array,
+        fingers_on: wp.array,
+        frozen: wp.array,
+        steps: wp.array,
+        grasped: wp.array,
+        on_step=None,
+    ) -> None:
+        """Advance ``x``/``v`` in place through one primitive; ``frozen``/``steps``/``grasped`` are (E,) outputs.
+
+        ``frozen`` must come in zeroed (or 1 for envs to leave untouched). ``params`` holds per-env arrays
+        ``scale``, ``inv_mass``, ``stretch_alpha``, ``bend_alpha``, ``table_mu``, ``self_mu``. The trajectory
+        arrays are (E, T): finger tip, jaw gap, holding and active flags (see simcloth.gripper).
+        ``on_step(k)``, if given, is called after every control step k (used to record video frames).
+        """
+        cfg, n, m = self.cfg, self.n, self.num_envs * self.n
+        for arr in (self.attached, self.calm, self.since, self.max_speed_env, grasped):
+            arr.zero_()
+        self.anchor.fill_(n)
+        traj_len = tip.shape[1]
+        # Launches are recorded once per call and relaunched with new scalars: Python launch overhead dominates
+        # small CPU batches otherwise.
+        rec = dict(device=self.device, record_cmd=True)
+        grasp = wp.launch(_grasp, dim=m, inputs=[x, hold, tip, gap, attach_index, frozen, self.grasp_half, n, 0],
+                          outputs=[self.attached, self.attach_offset, grasped, self.anchor], **rec)
+        advance = (self._resident_step if self.mode == "resident" else self._substeps)(
+            x, v, params, tip, gap, fingers_on, frozen, rec)
+        w = cfg.settle_window
+        motion = wp.launch(_motion, dim=m, inputs=[x, active, 0, w, frozen, self.since, n, 1.0 / (w * self.control_dt)],
+                           outputs=[self.x_start, self.max_speed_env], **rec)
+        settle = wp.launch(_settle, dim=self.num_envs, inputs=[active, 0, w, cfg.settle_speed, cfg.settle_steps,
+                                                          cfg.max_settle_steps, self.max_speed_env],
+                           outputs=[self.calm, self.since, frozen, steps], **rec)
+        wp.copy(self.x_start, x)  # step 0 starts a settle window (or the primitive)
+        for k in range(traj_len + cfg.max_settle_steps):
+            kk = min(k, traj_len - 1)
+            if k < traj_len:
+                grasp.set_param_by_name("k", kk)
+                grasp.launch()
+            advance(kk, k < traj_len)
             motion.set_param_by_name("k", k)
             motion.launch()
             settle.set_param_by_name("k", k)

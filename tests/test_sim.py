@@ -290,13 +290,14 @@ def test_coloured_launches_equal_the_serial_sweep():
     assert not np.array_equal(serial.numpy(), start)
 
 
-def _simulator_kernels(caps=(1024,)):
-    """Every Warp kernel of the simulator: the modules' own and the fused ones for each tile capacity."""
+def _simulator_kernels(caps=(1024,), resident_caps=(1024,)):
+    """Every Warp kernel of the simulator: the modules' own, the fused ones for each tile capacity in ``caps`` and
+    the resident one for each in ``resident_caps``."""
     from simcloth import cloth, raster, render
     kernels = [k for m in (cloth, render, raster) for k in vars(m).values() if isinstance(k, wp.Kernel)]
     for cap in caps:
         kernels += [cloth._solve_kernel(cap), cloth._contact_kernel(cap), cloth._grid_kernel(1024)]
-    return kernels
+    return kernels + [cloth._resident_kernel(cap, 1024, 256) for cap in resident_caps]
 
 
 def test_simulator_kernels_compile_no_adjoints():
@@ -310,35 +311,60 @@ def test_simulator_kernels_compile_no_adjoints():
 
 @pytest.mark.skipif(90 not in wp.get_cuda_supported_archs(), reason="this Warp build cannot compile for CUDA")
 def test_kernels_compile_for_an_h100_without_one(tmp_path):
-    """The CUDA build of every simulator kernel -- the fused kernels' shared-memory tiles and block barriers only
-    exist there -- compiles for sm_90 ahead of time (NVRTC, no GPU needed), and the largest tile that
-    ``solver: auto`` fuses stays within an H100's 227 kB of shared memory per block."""
+    """The CUDA build of every simulator kernel -- the block kernels' shared-memory tiles and barriers only exist
+    there -- compiles for sm_90 ahead of time (NVRTC, no GPU needed); the largest tiles that ``solver: auto`` or
+    ``resident`` may use stay within an H100's 227 kB of shared memory per block, and two resident blocks of the
+    64x64 towel's tile fit one multiprocessor."""
     import json
-    from simcloth.cloth import FUSED_MAX_CAPACITY
-    modules = {k.module.name: k.module for k in _simulator_kernels((1024, FUSED_MAX_CAPACITY))}
+    from simcloth.cloth import FUSED_MAX_CAPACITY, RESIDENT_MAX_CAPACITY, _resident_blocks
+    kernels = _simulator_kernels((1024, FUSED_MAX_CAPACITY), (RESIDENT_MAX_CAPACITY,))
+    modules = {k.module.name: k.module for k in kernels}
     for name, module in modules.items():
         assert wp.compile_aot_module(module, arch=90, module_dir=tmp_path / name), name
     smem = {k: v for f in tmp_path.glob("*/*.meta") for k, v in json.loads(f.read_text()).items()}
     assert smem and not any("backward" in k for k in smem)
     assert max(smem.values()) == 12 * FUSED_MAX_CAPACITY <= 227 * 1024
+    # the resident kernel's two tiles and its flag: what _resident_blocks assumes
+    assert [v for k, v in smem.items() if "resident" in k] == [24 * RESIDENT_MAX_CAPACITY + 32]
+    assert _resident_blocks(4096) == 2 and _resident_blocks(RESIDENT_MAX_CAPACITY) == 1
 
 
-def test_fused_solve_equals_the_split_launches():
-    """The fused substep kernel (predict, sweep, tether, skin check in one launch) changes no bit of the result:
-    a crumpled reset and two pick-and-places of a batch, with grasps, self-collision and list rebuilds."""
+def test_solver_choice():
+    """``auto`` is the resident step on the CPU, and on a GPU fuses where the tile fits a block, else splits; an
+    explicit block solver whose tile cannot fit a GPU block is refused up front with the reason."""
+    from simcloth.cloth import FUSED_MAX_CAPACITY, RESIDENT_MAX_CAPACITY, _solver_mode
+    assert _solver_mode("auto", 4096, cpu=False) == "fused"
+    assert _solver_mode("auto", FUSED_MAX_CAPACITY + 1024, cpu=False) == "split"
+    assert _solver_mode("auto", FUSED_MAX_CAPACITY + 1024, cpu=True) == "resident"
+    assert _solver_mode("resident", RESIDENT_MAX_CAPACITY, cpu=False) == "resident"
+    assert _solver_mode("resident", 10**6, cpu=True) == "resident"
+    with pytest.raises(ValueError, match="resident.*6144 particles.*7168"):
+        _solver_mode("resident", RESIDENT_MAX_CAPACITY + 1024, cpu=False)
+    with pytest.raises(ValueError, match="fused"):
+        _solver_mode("fused", FUSED_MAX_CAPACITY + 1024, cpu=False)
+    assert _solver_mode("split", 10**6, cpu=False) == "split"
+
+
+def test_block_solvers_equal_the_split_launches():
+    """The resident control step (one launch) and the fused substeps (four launches each) change no bit of the
+    split kernels' result: a crumpled reset and two pick-and-places of a batch, with grasps, self-collision and
+    list rebuilds."""
     def run(solver):
         env = simcloth.make_env("towel", num_envs=2, garment_params={"resolution": 12}, cloth={"solver": solver})
-        assert env.solver.fused == (solver == "fused")
+        assert env.solver.mode == solver
         s = env.reset(jax.random.key(3))
         for k in range(2):
             s = env.step(s, jax.random.uniform(jax.random.key(k), (2, 4), minval=-0.4, maxval=0.4))
-        return s, env.solver.skin_stats()["rebuilds"]
+        return s, env.solver.skin_stats()
 
-    fused, rebuilds = run("fused")
-    split, _ = run("split")
-    np.testing.assert_array_equal(np.asarray(fused.x), np.asarray(split.x))
-    np.testing.assert_array_equal(np.asarray(fused.v), np.asarray(split.v))
-    assert np.all(rebuilds > 1) and np.any(np.asarray(fused.info["grasped"]) > 0)
+    split, split_stats = run("split")
+    assert np.all(split_stats["rebuilds"] > 1) and np.any(np.asarray(split.info["grasped"]) > 0)
+    for solver in ("resident", "fused"):
+        s, stats = run(solver)
+        np.testing.assert_array_equal(np.asarray(s.x), np.asarray(split.x), err_msg=solver)
+        np.testing.assert_array_equal(np.asarray(s.v), np.asarray(split.v), err_msg=solver)
+        for key in ("rebuilds", "peak"):
+            np.testing.assert_array_equal(stats[key], split_stats[key], err_msg=f"{solver} {key}")
 
 
 def test_bad_solver_name_is_refused():
