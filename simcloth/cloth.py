@@ -303,7 +303,8 @@ def _sort_func(chunk: int):
         carry = e * n  # items of the envs before this one (each env has n): the global scan's offset
         for o in range(0, table, chunk):
             t = wp.tile_load(count, shape=chunk, offset=base + o)
-            wp.tile_store(start, wp.tile_scan_exclusive(t) + wp.tile_full(chunk, carry, dtype=wp.int32), offset=base + o)
+            scan = wp.tile_scan_exclusive(t) + wp.tile_full(chunk, carry, dtype=wp.int32)
+            wp.tile_store(start, scan, offset=base + o)
             carry += wp.tile_sum(t)[0]
         wp.tile_scatter_masked(sync, 0, sync[0], False)
         for li in range(lane, n, bd):
@@ -429,8 +430,6 @@ def _build_row(
     wp.atomic_max(peak, e, cnt)
     if lost != 0:
         wp.atomic_add(overflow, e, 1)
-
-
 
 
 @wp.kernel
@@ -882,10 +881,10 @@ def _resident_blocks(cap: int) -> int:
 
 def _resident_kernel(cap: int, chunk: int, threads: int):
     """A whole control step in one launch, a thread block per env: the env's positions at the start of the substep
-    and predicted (2 x n <= ``cap``) stay in shared memory through all its substeps -- predict, constraint sweep,
-    tether, skin check, list rebuild (_sort_func, _build_row), contacts, update -- and only the velocities (each
-    thread its own particles), the new contact positions between the Jacobi pass's barrier and the update, and
-    the neighbour lists go through global memory. The same arithmetic in the same order as the fused and split
+    and predicted (two tiles of ``cap`` >= n) stay in shared memory through all its substeps -- predict, constraint
+    sweep, tether, skin check, list rebuild (_sort_func, _build_row), contacts, update -- and only the velocities
+    (each thread its own particles), the new contact positions between the Jacobi pass's barrier and the update,
+    and the neighbour lists go through global memory. The same arithmetic in the same order as the fused and split
     substeps, so results are identical. ``force``: rebuild the lists at the first substep (the positions changed
     since they were built).
 
