@@ -7,20 +7,23 @@
 #   bash tools/gpu/datagen.sh [SECONDS]     # datagen stops starting segments at this deadline (default 420)
 #
 # Environment: DATA (default /tmp/towel50k), EPISODES (default 2560 = 51,200 transitions), SEGMENT (episodes per
-# segment = simulator batch, default 512), SIM=0 skips the simulator benchmark, SIM_REPEATS (default 2).
+# segment = simulator batch, default 512), SIM=0 skips the simulator benchmark, SIM_REPEATS (default 2), SOLVER
+# (cloth.solver for both, default: the config's, i.e. auto).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/dg}; D=${DATA:-/tmp/towel50k}; EPISODES=${EPISODES:-2560}; SEGMENT=${SEGMENT:-512}
 END=$(( $(date +%s) + ${1:-420} ))
+SOLVER_ARGS=(); SOLVER_SET=()
+[ -n "${SOLVER:-}" ] && SOLVER_ARGS=(--cloth solver="$SOLVER") && SOLVER_SET=(sim.cloth.solver="$SOLVER")
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 if [ "${SIM:-1}" != 0 ]; then
-  timeout 150 python3 benchmarks/sim.py --garments towel64 --envs 1024 --self-collision on --repeats "${SIM_REPEATS:-2}" 2>&1 \
+  timeout 150 python3 benchmarks/sim.py --garments towel64 --envs 1024 --self-collision on --repeats "${SIM_REPEATS:-2}" "${SOLVER_ARGS[@]}" 2>&1 \
     | grep '^{' | tee -a "$OUT/sim.jsonl"
 fi
 t=$(( END - $(date +%s) ))
 [ "$t" -gt 30 ] && timeout "$t" python3 -m datagen.cli run --config configs/datagen/towel.yaml --out "$D" \
-  --episodes "$EPISODES" --set episodes_per_segment="$SEGMENT" --no-progress 2>&1 | tail -4 | tee -a "$OUT/datagen.txt"
+  --episodes "$EPISODES" --set episodes_per_segment="$SEGMENT" "${SOLVER_SET[@]}" --no-progress 2>&1 | tail -4 | tee -a "$OUT/datagen.txt"
 [ -f "$D/manifest.json" ] && cp "$D/manifest.json" "$OUT/"
 timeout 90 python3 -m datagen.cli verify "$D" 2>&1 | tail -4 | tee -a "$OUT/verify.txt"
 du -sh "$D" | tee -a "$OUT/datagen.txt"
