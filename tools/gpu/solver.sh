@@ -4,6 +4,7 @@
 # the split launches, and the resident step at 128, on the same machine. JSON lines go to $OUT/sim.jsonl.
 #
 #   ENVS="256 1024" bash tools/gpu/solver.sh   (default: ENVS=1024)
+#   VARIANTS="resident-256 fused-256" bash tools/gpu/solver.sh   (a subset, in this order, when time is short)
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/solver}; mkdir -p "$OUT"
@@ -14,7 +15,10 @@ sim() {  # label, repeats, then --cloth overrides
     --repeats "$repeats" --kernel-timing --cloth "$@" 2>&1 | tee -a "$OUT/sim.log" \
     | grep '^{' | sed "s/}$/, \"variant\": \"$label\"}/" | tee -a "$OUT/sim.jsonl"
 }
-sim resident-256 2 solver=resident solver_threads=256  # most important first: a call may run out of time
-sim fused-256 1 solver=fused solver_threads=256
-sim split 1 solver=split
-sim resident-128 1 solver=resident solver_threads=128
+for v in ${VARIANTS:-resident-256 fused-256 split resident-128}; do  # most important first: a call may run out
+  case $v in
+    resident-*) sim "$v" 2 solver=resident solver_threads="${v#resident-}" ;;
+    fused-*) sim "$v" 1 solver=fused solver_threads="${v#fused-}" ;;
+    split) sim split 1 solver=split ;;
+  esac
+done
