@@ -95,6 +95,7 @@ FUSED_MAX_SHARED_BYTES = 160 * 1024  # shared memory the block kernels may use p
 # fused substep kernels, 6,144 for the resident control step (two positions a particle; + its 8 kB bucket scan)
 FUSED_MAX_CAPACITY = FUSED_MAX_SHARED_BYTES // 12 // 1024 * 1024
 RESIDENT_MAX_CAPACITY = FUSED_MAX_SHARED_BYTES // 24 // 1024 * 1024
+RESIDENT_EXTRA_SHARED = 64  # bytes the resident kernel uses beside its two tiles (barrier tile, block reduction)
 ROW = wp.constant(16)  # hash buckets per row of cells along x: a row's neighbouring cells are neighbouring buckets
 
 
@@ -590,6 +591,86 @@ def _tether(
     p[i] = _tethered(p[i], p[e * n + la], float(geodesic[la, i - e * n]) * scale[e])
 
 
+# Writes into shared-memory tiles: Warp's element assignment ``tile[i] = v`` ends in a block barrier, so in a loop
+# whose trip count differs between a block's threads it deadlocks on a GPU (NVIDIA/warp#1298), and even in
+# step it costs a barrier per element. The block kernels therefore write tiles only with wp.tile_scatter_masked in
+# lockstep rounds: every thread runs the same number of rounds, a thread whose slot is past the end computes on a
+# clamped index and writes nothing. The CPU runs a block as one thread, where rounds are the serial loop.
+
+
+@wp.func
+def _rounds(count: int, bd: int):
+    return (count + bd - 1) // bd
+
+
+@wp.func
+def _predict_into(
+    q: Any,
+    xsrc: Any,
+    xoff: int,
+    v: wp.array(dtype=wp.vec3),
+    attached: wp.array(dtype=wp.int32),
+    attach_offset: wp.array(dtype=wp.vec3),
+    held: wp.vec3,
+    base: int,
+    n: int,
+    lane: int,
+    dt: float,
+    gravity: float,
+    damping: float,
+    max_speed: float,
+):
+    """Predicted positions of env particles base..base + n - 1 into tile q (positions at ``xsrc[i - xoff]``)."""
+    bd = wp.block_dim()
+    for r in range(_rounds(n, bd)):
+        li = wp.min(r * bd + lane, n - 1)
+        i = base + li
+        pi = wp.vec3(0.0)
+        if attached[i] != 0:
+            pi = held + attach_offset[i]
+        else:
+            pi = _predicted(xsrc[i - xoff], v[i], dt, gravity, damping, max_speed)
+        wp.tile_scatter_masked(q, li, pi, r * bd + lane < n)
+
+
+@wp.func
+def _sweep(
+    q: Any,
+    base: int,
+    lane: int,
+    ci: wp.array(dtype=wp.int32),
+    cj: wp.array(dtype=wp.int32),
+    crest: wp.array(dtype=float),
+    ckind: wp.array(dtype=wp.int32),
+    color_first: wp.array(dtype=wp.int32),
+    color_count: wp.array(dtype=wp.int32),
+    attached: wp.array(dtype=wp.int32),
+    s_e: float,
+    w: float,
+    stretch_alpha: float,
+    bend_alpha: float,
+    inv_dt2: float,
+):
+    """One Gauss-Seidel sweep of the constraints over the env's positions in tile q, colour by colour. A colour's
+    constraints share no particle, so its threads never touch the same entry; the rounds' barriers separate the
+    colours."""
+    bd = wp.block_dim()
+    for col in range(color_first.shape[0]):
+        first = color_first[col]
+        count = color_count[col]
+        for r in range(_rounds(count, bd)):
+            c = first + wp.min(r * bd + lane, count - 1)
+            li = ci[c]
+            lj = cj[c]
+            wi, wj, alpha = _constraint_terms(c, base + li, base + lj, ckind, attached, w, stretch_alpha, bend_alpha)
+            si, sj = _xpbd_shift(q[li], q[lj], wi, wj, alpha, crest[c] * s_e, inv_dt2)
+            on = r * bd + lane < count
+            pi = q[li] - si
+            pj = q[lj] + sj
+            wp.tile_scatter_masked(q, li, pi, on)
+            wp.tile_scatter_masked(q, lj, pj, on)
+
+
 def _tile_capacity(n: int) -> int:
     """Shared-memory positions per block for n particles: n rounded up to a multiple of 1,024, so that meshes of
     similar size share one compiled kernel (a tile's size is a compile-time constant)."""
@@ -599,7 +680,7 @@ def _tile_capacity(n: int) -> int:
 def _solve_kernel(cap: int):
     """The predict, constraint-sweep, tether and skin-check passes of one substep fused into one kernel: a thread
     block per env keeps the env's n <= ``cap`` predicted positions in shared memory through the colour-by-colour sweep
-    (one barrier per colour instead of one launch), then writes them to ``p``. The same arithmetic in the same
+    (block barriers instead of launches), then writes them to ``p``. The same arithmetic in the same
     order as the separate kernels, so results are identical; on the CPU a block is one thread (the serial sweep).
     """
 
@@ -648,27 +729,11 @@ def _solve_kernel(cap: int):
                 p[base + li] = x[base + li]
             return
         q = wp.tile_zeros(shape=cap, dtype=wp.vec3, storage="shared")
-        held = _lerp_tip(tip, e, k, a)
-        for li in range(lane, n, bd):
-            i = base + li
-            if attached[i] != 0:
-                q[li] = held + attach_offset[i]
-            else:
-                q[li] = _predicted(x[i], v[i], dt, gravity, damping, max_speed)
-        wp.tile_scatter_masked(q, 0, wp.vec3(0.0), False)  # a barrier: writes nothing
+        _predict_into(q, x, 0, v, attached, attach_offset, _lerp_tip(tip, e, k, a), base, n, lane, dt, gravity,
+                      damping, max_speed)
         s_e = scale[e]
-        w = inv_mass[e]
-        sa = stretch_alpha[e]
-        ba = bend_alpha[e]
-        for col in range(color_first.shape[0]):
-            for c in range(color_first[col] + lane, color_first[col] + color_count[col], bd):
-                li = ci[c]
-                lj = cj[c]
-                wi, wj, alpha = _constraint_terms(c, base + li, base + lj, ckind, attached, w, sa, ba)
-                si, sj = _xpbd_shift(q[li], q[lj], wi, wj, alpha, crest[c] * s_e, inv_dt2)
-                q[li] = q[li] - si
-                q[lj] = q[lj] + sj
-            wp.tile_scatter_masked(q, 0, wp.vec3(0.0), False)
+        _sweep(q, base, lane, ci, cj, crest, ckind, color_first, color_count, attached, s_e, inv_mass[e],
+               stretch_alpha[e], bend_alpha[e], inv_dt2)
         la = anchor[e]
         for li in range(lane, n, bd):
             i = base + li
@@ -854,15 +919,14 @@ def _contact_kernel(cap: int):
                 v[base + li] = wp.vec3(0.0)
             return
         q = wp.tile_zeros(shape=cap, dtype=wp.vec3, storage="shared")
-        for li in range(lane, n, bd):
+        for r in range(_rounds(n, bd)):
+            li = wp.min(r * bd + lane, n - 1)
             i = base + li
-            if attached[i] != 0:
-                q[li] = p[i]
-            else:
+            pi = p[i]
+            if attached[i] == 0:
                 pi, touching = _contact(i, e, x, p, 0, scale, table_mu, self_mu, fingers_on, tip, gap, finger_half, nbr,
                                         nbr_count, self_collision, k, a, thickness, max_push)
-                q[li] = pi
-        wp.tile_scatter_masked(q, 0, wp.vec3(0.0), False)  # a barrier: writes nothing
+            wp.tile_scatter_masked(q, li, pi, r * bd + lane < n)  # the last round's barrier: all reads are done
         for li in range(lane, n, bd):
             i = base + li
             v[i] = (q[li] - x[i]) * inv_dt
@@ -873,10 +937,10 @@ def _contact_kernel(cap: int):
 
 def _resident_blocks(cap: int) -> int:
     """Thread blocks of the resident kernel one multiprocessor should hold: 2 where two tiles fit its 227 kB of
-    shared memory (up to 4,096 particles), else 1. Unbounded, the compiler gives the kernel 183 registers per thread
-    (sm_90), so only one 256-thread block would run per multiprocessor and it would idle at each of the ~25 block
-    barriers of a substep; for two it caps them at 128 (160 bytes spilled)."""
-    return 2 if 2 * (24 * cap + 32) <= 227 * 1024 else 1
+    shared memory (up to 4,096 particles), else 1. Unbounded, the compiler gives the kernel 175 registers per thread
+    (sm_90), so only one 256-thread block would run per multiprocessor and it would idle at each of the ~230 block
+    barriers of a substep; for two it caps them at 128 (120 bytes spilled)."""
+    return 2 if 2 * (24 * cap + RESIDENT_EXTRA_SHARED) <= 227 * 1024 else 1
 
 
 def _resident_kernel(cap: int, chunk: int, threads: int):
@@ -961,9 +1025,11 @@ def _resident_kernel(cap: int, chunk: int, threads: int):
             return
         xs = wp.tile_zeros(shape=cap, dtype=wp.vec3, storage="shared")
         ps = wp.tile_zeros(shape=cap, dtype=wp.vec3, storage="shared")
-        flag = wp.tile_zeros(shape=1, dtype=wp.int32, storage="shared")  # "rebuild now", and the barriers' tile
-        for li in range(lane, n, bd):
-            xs[li] = x[base + li]
+        sync = wp.tile_zeros(shape=1, dtype=wp.int32, storage="shared")  # only for barriers
+        rounds = _rounds(n, bd)
+        for r in range(rounds):
+            li = wp.min(r * bd + lane, n - 1)
+            wp.tile_scatter_masked(xs, li, x[base + li], r * bd + lane < n)
         s_e = scale[e]
         w = inv_mass[e]
         sa = stretch_alpha[e]
@@ -976,44 +1042,32 @@ def _resident_kernel(cap: int, chunk: int, threads: int):
             grid_now = int(0)
             if self_collision != 0 and s % every == 0:
                 grid_now = 1
-            held = _lerp_tip(tip, e, k, a)
-            for li in range(lane, n, bd):
-                i = base + li
-                if attached[i] != 0:
-                    ps[li] = held + attach_offset[i]
-                else:
-                    ps[li] = _predicted(xs[li], v[i], dt, gravity, damping, max_speed)
-            if lane == 0:
-                flag[0] = 0
-                if s == 0:
-                    flag[0] = force
-            wp.tile_scatter_masked(flag, 0, 0, False)  # a barrier: writes nothing
-            for col in range(color_first.shape[0]):
-                for c in range(color_first[col] + lane, color_first[col] + color_count[col], bd):
-                    li = ci[c]
-                    lj = cj[c]
-                    wi, wj, alpha = _constraint_terms(c, base + li, base + lj, ckind, attached, w, sa, ba)
-                    si, sj = _xpbd_shift(ps[li], ps[lj], wi, wj, alpha, crest[c] * s_e, inv_dt2)
-                    ps[li] = ps[li] - si
-                    ps[lj] = ps[lj] + sj
-                wp.tile_scatter_masked(flag, 0, 0, False)
+            _predict_into(ps, xs, base, v, attached, attach_offset, _lerp_tip(tip, e, k, a), base, n, lane, dt,
+                          gravity, damping, max_speed)
+            _sweep(ps, base, lane, ci, cj, crest, ckind, color_first, color_count, attached, s_e, w, sa, ba, inv_dt2)
             pa = wp.vec3(0.0)
             if la < n:
-                pa = ps[la]
-            wp.tile_scatter_masked(flag, 0, 0, False)  # every thread has the anchor before any writes
-            for li in range(lane, n, bd):
+                pa = ps[la]  # the grasped anchor: attached, so the tether below never writes it
+            moved = int(0)
+            for r in range(rounds):
+                li = wp.min(r * bd + lane, n - 1)
                 i = base + li
                 pi = ps[li]
-                if la < n and attached[i] == 0:
+                pulled = la < n and attached[i] == 0
+                if pulled:
                     pi = _tethered(pi, pa, float(geodesic[la, li]) * s_e)
-                    ps[li] = pi
-                if grid_now != 0:
+                if grid_now != 0:  # (Warp's `and` does not short-circuit, and x_build is a stub without lists)
                     if wp.length(pi - x_build[i]) > half_skin * s_e:
-                        flag[0] = 1
-            wp.tile_scatter_masked(flag, 0, 0, False)
-            if grid_now != 0 and flag[0] != 0:  # the same for the whole block
-                sort_env(e, lane, ps, base, scale, inv_cell, n, table, flag, cell, key, slot, count, start, items)
-                wp.tile_scatter_masked(flag, 0, 0, False)
+                        moved = 1
+                wp.tile_scatter_masked(ps, li, pi, pulled and r * bd + lane < n)
+            stale = int(0)
+            if grid_now != 0:  # the same for the whole block, as are the branches on ``stale`` below
+                stale = wp.tile_extract(wp.tile_max(wp.tile(moved)), 0)
+                if s == 0 and force != 0:
+                    stale = 1
+            if stale != 0:
+                sort_env(e, lane, ps, base, scale, inv_cell, n, table, sync, cell, key, slot, count, start, items)
+                wp.tile_scatter_masked(sync, 0, 0, False)  # barrier: the sorted buckets are visible to every thread
                 for li in range(lane, n, bd):
                     _build_row(base + li, e, li, ps, base, rest_pos, scale, cell, items, start, count, table,
                                thickness, reach, layer_dz, x_build, nbr, nbr_count, rebuilds, overflow, peak)
@@ -1024,12 +1078,15 @@ def _resident_kernel(cap: int, chunk: int, threads: int):
                     pi, touching = _contact(i, e, xs, ps, base, scale, table_mu, self_mu, fingers_on, tip, gap,
                                             finger_half, nbr, nbr_count, grid_now, k, a, thickness, max_push)
                 p_out[i] = pi
-            wp.tile_scatter_masked(flag, 0, 0, False)  # all reads of the substep's positions done
-            for li in range(lane, n, bd):
+            wp.tile_scatter_masked(sync, 0, 0, False)  # barrier: all reads of the substep's positions are done
+            for r in range(rounds):
+                li = wp.min(r * bd + lane, n - 1)
                 i = base + li
                 pi = p_out[i]
-                v[i] = (pi - xs[li]) * inv_dt
-                xs[li] = pi
+                on = r * bd + lane < n
+                if on:
+                    v[i] = (pi - xs[li]) * inv_dt
+                wp.tile_scatter_masked(xs, li, pi, on)
         for li in range(lane, n, bd):
             x[base + li] = xs[li]
 

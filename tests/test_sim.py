@@ -316,7 +316,7 @@ def test_kernels_compile_for_an_h100_without_one(tmp_path):
     ``resident`` may use stay within an H100's 227 kB of shared memory per block, and two resident blocks of the
     64x64 towel's tile fit one multiprocessor."""
     import json
-    from simcloth.cloth import FUSED_MAX_CAPACITY, RESIDENT_MAX_CAPACITY, _resident_blocks
+    from simcloth.cloth import FUSED_MAX_CAPACITY, RESIDENT_EXTRA_SHARED, RESIDENT_MAX_CAPACITY, _resident_blocks
     kernels = _simulator_kernels((1024, FUSED_MAX_CAPACITY), (RESIDENT_MAX_CAPACITY,))
     modules = {k.module.name: k.module for k in kernels}
     for name, module in modules.items():
@@ -324,9 +324,43 @@ def test_kernels_compile_for_an_h100_without_one(tmp_path):
     smem = {k: v for f in tmp_path.glob("*/*.meta") for k, v in json.loads(f.read_text()).items()}
     assert smem and not any("backward" in k for k in smem)
     assert max(smem.values()) == 12 * FUSED_MAX_CAPACITY <= 227 * 1024
-    # the resident kernel's two tiles and its flag: what _resident_blocks assumes
-    assert [v for k, v in smem.items() if "resident" in k] == [24 * RESIDENT_MAX_CAPACITY + 32]
+    # the resident kernel's two tiles and a few bytes more: what _resident_blocks assumes
+    (resident,) = [v for k, v in smem.items() if "resident" in k]
+    assert 24 * RESIDENT_MAX_CAPACITY < resident <= 24 * RESIDENT_MAX_CAPACITY + RESIDENT_EXTRA_SHARED
     assert _resident_blocks(4096) == 2 and _resident_blocks(RESIDENT_MAX_CAPACITY) == 1
+
+
+def _tile_element_writes(source: str) -> list[str]:
+    """Subscript assignments to shared tiles in Warp code: to a name bound to ``wp.tile_zeros/ones/empty`` or to a
+    generic (``Any``) parameter, which the block kernels hand tiles through."""
+    import ast
+    bad = []
+    for fn in ast.walk(ast.parse(source)):
+        if not isinstance(fn, ast.FunctionDef):
+            continue
+        tiles = {a.arg for a in fn.args.args if isinstance(a.annotation, ast.Name) and a.annotation.id == "Any"}
+        for node in ast.walk(fn):
+            if isinstance(node, ast.Assign) and isinstance(node.value, ast.Call) and \
+                    getattr(node.value.func, "attr", "") in ("tile_zeros", "tile_ones", "tile_empty"):
+                tiles |= {t.id for t in node.targets if isinstance(t, ast.Name)}
+        for node in ast.walk(fn):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target] \
+                if isinstance(node, ast.AugAssign) else []
+            bad += [f"{fn.name}:{node.lineno}" for t in targets
+                    if isinstance(t, ast.Subscript) and isinstance(t.value, ast.Name) and t.value.id in tiles]
+    return bad
+
+
+def test_block_kernels_write_tiles_only_in_lockstep():
+    """``tile[i] = v`` on a shared tile is a block barrier; in a loop whose trip count differs between threads it
+    deadlocks a GPU (and the CPU, one thread per block, cannot show it). The simulator's kernels write tiles only
+    through wp.tile_scatter_masked in lockstep rounds (docs/simcloth.md, "Writing shared memory")."""
+    import inspect
+    from simcloth import cloth
+    assert _tile_element_writes(inspect.getsource(cloth)) == []
+    assert _tile_element_writes("def k(q: Any):\n    q[0] = 1\n") == ["k:2"]
+    assert _tile_element_writes("def k():\n    t = wp.tile_zeros(shape=4)\n    t[1] += 2.0\n") == ["k:3"]
+    assert _tile_element_writes("def k(a: wp.array):\n    a[0] = 1\n") == []
 
 
 def test_solver_choice():
