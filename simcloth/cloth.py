@@ -58,7 +58,7 @@ class ClothConfig:
     self_collision_skin: float = 0.75  # neighbour-list margin in contact distances; lists rebuilt after a skin/2 move
     self_collision_neighbors: int = 64  # neighbour-list capacity per particle (overflow is counted: skin_stats)
     # "resident": a control step in one launch, an env's cloth in one block's shared memory; "fused": a substep in
-    # four such launches; "split": a launch per pass; "auto": resident on the CPU, fused on a GPU (docs/simcloth.md)
+    # four such launches; "split": a launch per pass; "auto": resident on the CPU, split on a GPU (docs/simcloth.md)
     solver: str = "auto"
     solver_threads: int = 256  # threads per env (one block) of the resident / fused kernels on a GPU
     separation_speed: float = 1.0  # m/s: cap on how fast contacts (cloth-cloth, fingers) push particles out
@@ -92,7 +92,7 @@ class ClothConfig:
 
 FUSED_MAX_SHARED_BYTES = 160 * 1024  # shared memory the block kernels may use per env on a GPU (H100: 227 kB)
 # ... which holds this many particles' positions (12 bytes each; tiles come in multiples of 1,024): 13,312 for the
-# fused substep kernels, 6,144 for the resident control step (two positions a particle; + its 8 kB bucket scan)
+# fused substep kernels, 6,144 for the resident control step (two positions a particle)
 FUSED_MAX_CAPACITY = FUSED_MAX_SHARED_BYTES // 12 // 1024 * 1024
 RESIDENT_MAX_CAPACITY = FUSED_MAX_SHARED_BYTES // 24 // 1024 * 1024
 RESIDENT_EXTRA_SHARED = 64  # bytes the resident kernel uses beside its two tiles (barrier tile, block reduction)
@@ -1227,12 +1227,13 @@ def _settle(
 
 def _solver_mode(solver: str, cap: int, cpu: bool) -> str:
     """The solver a ``ClothConfig.solver`` means for a tile of ``cap`` particles. "auto": on the CPU the resident
-    step (the fewest launches: measured 0-40 % faster than fused, docs/benchmarks.md); on a GPU the fused substeps
-    where the tile fits a block, else split. An explicit block solver whose tile cannot fit a GPU block is an error
-    (the launch would fail with an unhelpful message)."""
+    step (the fewest launches: measured 10-40 % faster than fused there, docs/benchmarks.md); on a GPU the split
+    launches, the only solver yet measured on one (the block kernels are compile-checked for sm_90 but have not
+    run on a GPU). An explicit block solver whose tile cannot fit a GPU block is an error (the launch would fail
+    with an unhelpful message)."""
     limit = {"resident": RESIDENT_MAX_CAPACITY, "fused": FUSED_MAX_CAPACITY}
     if solver == "auto":
-        return "resident" if cpu else "fused" if cap <= FUSED_MAX_CAPACITY else "split"
+        return "resident" if cpu else "split"
     if solver in limit and not cpu and cap > limit[solver]:
         raise ValueError(f"cloth.solver: {solver!r} holds at most {limit[solver]} particles per env in a GPU block's "
                          f"shared memory, this mesh needs a tile of {cap}; 'split' has no limit")

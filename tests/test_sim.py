@@ -312,7 +312,7 @@ def test_simulator_kernels_compile_no_adjoints():
 @pytest.mark.skipif(90 not in wp.get_cuda_supported_archs(), reason="this Warp build cannot compile for CUDA")
 def test_kernels_compile_for_an_h100_without_one(tmp_path):
     """The CUDA build of every simulator kernel -- the block kernels' shared-memory tiles and barriers only exist
-    there -- compiles for sm_90 ahead of time (NVRTC, no GPU needed); the largest tiles that ``solver: auto`` or
+    there -- compiles for sm_90 ahead of time (NVRTC, no GPU needed); the largest tiles that ``solver: fused`` or
     ``resident`` may use stay within an H100's 227 kB of shared memory per block, and two resident blocks of the
     64x64 towel's tile fit one multiprocessor."""
     import json
@@ -364,12 +364,12 @@ def test_block_kernels_write_tiles_only_in_lockstep():
 
 
 def test_solver_choice():
-    """``auto`` is the resident step on the CPU, and on a GPU fuses where the tile fits a block, else splits; an
-    explicit block solver whose tile cannot fit a GPU block is refused up front with the reason."""
+    """``auto`` is the resident step on the CPU and the split launches on a GPU (the only solver measured there so
+    far); an explicit block solver whose tile cannot fit a GPU block is refused up front with the reason."""
     from simcloth.cloth import FUSED_MAX_CAPACITY, RESIDENT_MAX_CAPACITY, _solver_mode
-    assert _solver_mode("auto", 4096, cpu=False) == "fused"
-    assert _solver_mode("auto", FUSED_MAX_CAPACITY + 1024, cpu=False) == "split"
+    assert _solver_mode("auto", 4096, cpu=False) == "split"
     assert _solver_mode("auto", FUSED_MAX_CAPACITY + 1024, cpu=True) == "resident"
+    assert _solver_mode("fused", FUSED_MAX_CAPACITY, cpu=False) == "fused"
     assert _solver_mode("resident", RESIDENT_MAX_CAPACITY, cpu=False) == "resident"
     assert _solver_mode("resident", 10**6, cpu=True) == "resident"
     with pytest.raises(ValueError, match="resident.*6144 particles.*7168"):
