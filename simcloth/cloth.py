@@ -3,12 +3,14 @@
 Model: particles joined by stretch/shear and bend distance constraints, solved with XPBD "small steps" (many
 substeps, one Gauss-Seidel sweep each; Macklin et al. 2019, "Small Steps in Physics Simulation"). Every substep
 predicts positions under gravity, sweeps the constraints colour by colour (no two constraints of a colour share a
-particle), applies long-range attachments to a grasped particle -- these passes fused into one kernel with a
-thread block per env and its positions in shared memory (see :func:`_solve_kernel`), or split into a launch each
-and, on the GPU, one per colour -- resolves particle self-collision (neighbour lists), one-way
-collision with the gripper's finger boxes and table contact with Coulomb friction in one Jacobi pass, then derives
-velocities from the position change. Contact pushes are capped per substep so a deep overlap never launches the
-cloth. No float atomics touch positions, so a batch is bit-identical to its envs stepped alone on the CPU.
+particle), applies long-range attachments to a grasped particle, resolves particle self-collision (neighbour
+lists), one-way collision with the gripper's finger boxes and table contact with Coulomb friction in one Jacobi
+pass, then derives velocities from the position change. Three solvers run these passes with the same arithmetic
+(``ClothConfig.solver``): a launch per pass and, on a GPU, per colour (split); four launches per substep with a
+thread block per env and its positions in shared memory (fused, :func:`_solve_kernel`); or one such launch per
+control step (resident, :func:`_resident_kernel`). Contact pushes are capped per substep so a deep overlap never
+launches the cloth. No float atomics touch positions, so a batch is bit-identical to its envs stepped alone on the
+CPU.
 
 All envs share one topology; env e owns particles ``[e*N, (e+1)*N)`` of flat arrays. Per-env parameters (scale,
 inverse mass, compliance, friction) are arrays of length E. Self-collision walks per-particle neighbour (Verlet)
