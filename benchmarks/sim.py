@@ -98,6 +98,7 @@ def bench(name: str, num_envs: int, self_collision: bool, repeats: int, render_s
         "particles": env.num_particles,
         "num_envs": num_envs,
         "self_collision": self_collision,
+        "solver": env.solver.mode,  # what cloth.solver (default "auto") chose here
         "substeps_per_control_step": env.cfg.cloth.substeps,
         "self_collision_every": env.cfg.cloth.self_collision_every,
         "transitions_per_s": num_envs / step,

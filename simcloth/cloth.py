@@ -89,7 +89,8 @@ class ClothConfig:
         check(self.self_collision_skin > 0, "self_collision_skin", "must be > 0")
         check(self.self_collision_neighbors >= 1, "self_collision_neighbors", "must be >= 1")
         check(self.solver in SOLVERS, "solver", f"must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        check(self.solver_threads >= 1, "solver_threads", "must be >= 1")
+        check(1 <= self.solver_threads <= 1024, "solver_threads",
+              f"must be 1..1024 (threads of a CUDA block), got {self.solver_threads}")
 
 
 FUSED_MAX_SHARED_BYTES = 160 * 1024  # shared memory the block kernels may use per env on a GPU (H100: 227 kB)

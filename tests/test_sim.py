@@ -404,6 +404,8 @@ def test_block_solvers_equal_the_split_launches():
 def test_bad_solver_name_is_refused():
     with pytest.raises(ValueError, match="solver"):
         ClothConfig(solver="tiles")
+    with pytest.raises(ValueError, match="solver_threads.*1..1024"):
+        ClothConfig(solver_threads=2048)
 
 
 def _folded_state(mesh, h, seed=0):
