@@ -379,12 +379,15 @@ def test_solver_choice():
     assert _solver_mode("split", 10**6, cpu=False) == "split"
 
 
-def test_block_solvers_equal_the_split_launches():
+@pytest.mark.parametrize("cloth, solvers", [({}, ("resident", "fused")), ({"self_collision": False}, ("resident",)),
+                                            ({"self_collision_every": 2}, ("resident",))])
+def test_block_solvers_equal_the_split_launches(cloth, solvers):
     """The resident control step (one launch) and the fused substeps (four launches each) change no bit of the
-    split kernels' result: a crumpled reset and two pick-and-places of a batch, with grasps, self-collision and
-    list rebuilds."""
+    split kernels' result: a crumpled reset and two pick-and-places of a batch, with grasps, self-collision (on,
+    off, every second substep) and list rebuilds."""
     def run(solver):
-        env = simcloth.make_env("towel", num_envs=2, garment_params={"resolution": 12}, cloth={"solver": solver})
+        env = simcloth.make_env("towel", num_envs=2, garment_params={"resolution": 12},
+                                cloth={"solver": solver, **cloth})
         assert env.solver.mode == solver
         s = env.reset(jax.random.key(3))
         for k in range(2):
@@ -392,8 +395,9 @@ def test_block_solvers_equal_the_split_launches():
         return s, env.solver.skin_stats()
 
     split, split_stats = run("split")
-    assert np.all(split_stats["rebuilds"] > 1) and np.any(np.asarray(split.info["grasped"]) > 0)
-    for solver in ("resident", "fused"):
+    assert np.any(np.asarray(split.info["grasped"]) > 0)
+    assert np.all(split_stats["rebuilds"] > 1) == cloth.get("self_collision", True)
+    for solver in solvers:
         s, stats = run(solver)
         np.testing.assert_array_equal(np.asarray(s.x), np.asarray(split.x), err_msg=solver)
         np.testing.assert_array_equal(np.asarray(s.v), np.asarray(split.v), err_msg=solver)
