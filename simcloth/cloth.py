@@ -607,6 +607,13 @@ def _rounds(count: int, bd: int):
 
 
 @wp.func
+def _slot(r: int, lane: int, count: int):
+    """This thread's item in lockstep round r: its index, clamped to the last item, and whether it is a real one."""
+    j = r * wp.block_dim() + lane
+    return wp.min(j, count - 1), j < count
+
+
+@wp.func
 def _predict_into(
     q: Any,
     xsrc: Any,
@@ -626,14 +633,14 @@ def _predict_into(
     """Predicted positions of env particles base..base + n - 1 into tile q (positions at ``xsrc[i - xoff]``)."""
     bd = wp.block_dim()
     for r in range(_rounds(n, bd)):
-        li = wp.min(r * bd + lane, n - 1)
+        li, on = _slot(r, lane, n)
         i = base + li
         pi = wp.vec3(0.0)
         if attached[i] != 0:
             pi = held + attach_offset[i]
         else:
             pi = _predicted(xsrc[i - xoff], v[i], dt, gravity, damping, max_speed)
-        wp.tile_scatter_masked(q, li, pi, r * bd + lane < n)
+        wp.tile_scatter_masked(q, li, pi, on)
 
 
 @wp.func
@@ -662,12 +669,12 @@ def _sweep(
         first = color_first[col]
         count = color_count[col]
         for r in range(_rounds(count, bd)):
-            c = first + wp.min(r * bd + lane, count - 1)
+            slot, on = _slot(r, lane, count)
+            c = first + slot
             li = ci[c]
             lj = cj[c]
             wi, wj, alpha = _constraint_terms(c, base + li, base + lj, ckind, attached, w, stretch_alpha, bend_alpha)
             si, sj = _xpbd_shift(q[li], q[lj], wi, wj, alpha, crest[c] * s_e, inv_dt2)
-            on = r * bd + lane < count
             pi = q[li] - si
             pj = q[lj] + sj
             wp.tile_scatter_masked(q, li, pi, on)
@@ -923,13 +930,13 @@ def _contact_kernel(cap: int):
             return
         q = wp.tile_zeros(shape=cap, dtype=wp.vec3, storage="shared")
         for r in range(_rounds(n, bd)):
-            li = wp.min(r * bd + lane, n - 1)
+            li, on = _slot(r, lane, n)
             i = base + li
             pi = p[i]
             if attached[i] == 0:
                 pi, touching = _contact(i, e, x, p, 0, scale, table_mu, self_mu, fingers_on, tip, gap, finger_half, nbr,
                                         nbr_count, self_collision, k, a, thickness, max_push)
-            wp.tile_scatter_masked(q, li, pi, r * bd + lane < n)  # the last round's barrier: all reads are done
+            wp.tile_scatter_masked(q, li, pi, on)  # the last round's barrier: all reads are done
         for li in range(lane, n, bd):
             i = base + li
             v[i] = (q[li] - x[i]) * inv_dt
@@ -1031,8 +1038,8 @@ def _resident_kernel(cap: int, chunk: int, threads: int):
         sync = wp.tile_zeros(shape=1, dtype=wp.int32, storage="shared")  # only for barriers
         rounds = _rounds(n, bd)
         for r in range(rounds):
-            li = wp.min(r * bd + lane, n - 1)
-            wp.tile_scatter_masked(xs, li, x[base + li], r * bd + lane < n)
+            li, on = _slot(r, lane, n)
+            wp.tile_scatter_masked(xs, li, x[base + li], on)
         s_e = scale[e]
         w = inv_mass[e]
         sa = stretch_alpha[e]
@@ -1053,7 +1060,7 @@ def _resident_kernel(cap: int, chunk: int, threads: int):
                 pa = ps[la]  # the grasped anchor: attached, so the tether below never writes it
             moved = int(0)
             for r in range(rounds):
-                li = wp.min(r * bd + lane, n - 1)
+                li, on = _slot(r, lane, n)
                 i = base + li
                 pi = ps[li]
                 pulled = la < n and attached[i] == 0
@@ -1062,7 +1069,7 @@ def _resident_kernel(cap: int, chunk: int, threads: int):
                 if grid_now != 0:  # (Warp's `and` does not short-circuit, and x_build is a stub without lists)
                     if wp.length(pi - x_build[i]) > half_skin * s_e:
                         moved = 1
-                wp.tile_scatter_masked(ps, li, pi, pulled and r * bd + lane < n)
+                wp.tile_scatter_masked(ps, li, pi, pulled and on)
             stale = int(0)
             if grid_now != 0:  # the same for the whole block, as are the branches on ``stale`` below
                 stale = wp.tile_extract(wp.tile_max(wp.tile(moved)), 0)
@@ -1083,10 +1090,9 @@ def _resident_kernel(cap: int, chunk: int, threads: int):
                 p_out[i] = pi
             wp.tile_scatter_masked(sync, 0, 0, False)  # barrier: all reads of the substep's positions are done
             for r in range(rounds):
-                li = wp.min(r * bd + lane, n - 1)
+                li, on = _slot(r, lane, n)
                 i = base + li
                 pi = p_out[i]
-                on = r * bd + lane < n
                 if on:
                     v[i] = (pi - xs[li]) * inv_dt
                 wp.tile_scatter_masked(xs, li, pi, on)
