@@ -267,25 +267,23 @@ def test_cpu_conv_forms_equal_the_library_layers(name):
     x = jax.random.uniform(jax.random.key(0), (2, 64, 64, 3)) - 0.5
     # each form jitted as one program: op by op, the many small slices would each compile on their own
     conv = jax.jit(lambda layer, x, cpu: layers.conv(layer, x, cfg.encoder.stride, cpu=cpu), static_argnums=2)
-    deconv = jax.jit(lambda layer, y, cpu, form: layers.conv_transpose(layer, y, cfg.decoder.stride, cpu=cpu,
-                                                                       form=form), static_argnums=(2, 3))
+    deconv = jax.jit(lambda layer, y, cpu: layers.conv_transpose(layer, y, cfg.decoder.stride, cpu=cpu),
+                     static_argnums=2)
     for layer in encoder.convs:
         a, b = conv(layer, x, True), conv(layer, x, False)
         _close(a, b, tol=1e-4)
         x = jax.nn.relu(b)
     y = decoder.dense(jax.random.normal(jax.random.key(1), (2, cfg.feature_dim)))[:, None, None, :]
     for layer in decoder.deconvs:
-        b = deconv(layer, y, False, None)
-        for form in (None, "patch", "scatter"):
-            a = deconv(layer, y, True, form)
-            assert a.shape == b.shape
-            _close(a, b, tol=1e-4)
+        a, b = deconv(layer, y, True), deconv(layer, y, False)
+        assert a.shape == b.shape
+        _close(a, b, tol=1e-4)
         y = jax.nn.elu(b)
     assert y.shape == (2, 64, 64, 3)
 
 
 def test_cpu_transposed_conv_forms_have_the_library_gradients():
-    """The col2im form's hand-written gradient (and im2col's automatic one) equal the library layer's."""
+    """The col2im form's hand-written gradient equals the library layer's."""
     from worldmodel import layers
 
     layer = nnx.ConvTranspose(8, 3, (6, 6), strides=(2, 2), padding="VALID", rngs=nnx.Rngs(0))
@@ -299,11 +297,9 @@ def test_cpu_transposed_conv_forms_have_the_library_gradients():
         graphdef, params = nnx.split(layer)
         return jax.grad(f, argnums=(0, 1))(params, x)
 
-    want = grads(cpu=False)
-    for form in ("patch", "scatter"):
-        got = grads(cpu=True, form=form)
-        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
-            _close(a, b, tol=1e-4)
+    got, want = grads(cpu=True), grads(cpu=False)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        _close(a, b, tol=1e-4)
 
 
 def test_cpu_decoder_in_pieces_equals_the_whole_batch(monkeypatch):

@@ -172,20 +172,19 @@ _shift_sum.defvjp(_shift_sum_fwd, _shift_sum_bwd)
 
 def _scatter_conv(x, sub):
     """What ``_patch_conv`` computes on ``x`` padded by J - 1 on each side with the (J, J, in, out) kernel ``sub``,
-    as one matmul per input pixel followed by J x J shifted adds (col2im). It moves fewer bytes than im2col when
-    the input is small against the output (the 1x1 map entering a decoder, or a wide map leaving it in 3 or 6
-    channels)."""
+    as one matmul per input pixel followed by J x J shifted adds (col2im): no padded taps in the matmul, whose
+    gradient then needs no scatter back into overlapping patches."""
     J, c = sub.shape[0], sub.shape[-1]
     n, h, w, cin = x.shape
     return _shift_sum((x @ sub.transpose(2, 0, 1, 3).reshape(cin, J * J * c)).reshape(n, h, w, J, J, c))
 
 
-def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = None, form: str | None = None):
+def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = None):
     """``layer(x)`` (VALID, ``stride``); on the CPU backend as one stride-1 convolution whose output channels are
     the stride x stride output phases, interleaved afterwards (sub-pixel form; equal up to rounding). That
-    convolution runs as im2col or col2im (``form`` "patch" / "scatter"; by default whichever moves fewer bytes:
-    the im2col patches against the col2im matmul's output). The parameters are the layer's own, so checkpoints
-    and counts do not change."""
+    convolution runs as col2im (:func:`_scatter_conv`): on a 2-core AMD EPYC its forward + backward beat im2col
+    on every decoder layer (TSSM decoder over 2,500 frames 14.6 -> 12.1 s, docs/benchmarks.md). The parameters
+    are the layer's own, so checkpoints and counts do not change."""
     if _library_layer(cpu):
         return layer(x)
     dt = layer.dtype or x.dtype
@@ -197,13 +196,7 @@ def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = 
     sub = wf.reshape(J, stride, J, stride, cin, cout)[::-1, :, ::-1]  # (j_y, r_y, j_x, r_x, in, out), reversed
     sub = sub.transpose(0, 2, 4, 1, 3, 5).reshape(J, J, cin, stride * stride * cout)
     h, w = x.shape[1:3]
-    if form is None:
-        form = "scatter" if h * w * stride * stride * cout < (h + J - 1) * (w + J - 1) * cin else "patch"
-    if form == "scatter":
-        y = _scatter_conv(x.astype(dt), sub)
-    else:
-        xp = jnp.pad(x.astype(dt), ((0, 0), (J - 1, J - 1), (J - 1, J - 1), (0, 0)))
-        y = _patch_conv(xp, sub, 1)
+    y = _scatter_conv(x.astype(dt), sub)
     n, qh, qw = y.shape[:3]
     y = y.reshape(n, qh, qw, stride, stride, cout).transpose(0, 1, 3, 2, 4, 5)
     y = y.reshape(n, qh * stride, qw * stride, cout)
