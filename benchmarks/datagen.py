@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from clothwm.hugepages import reexec_with_huge_pages  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -85,4 +86,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    reexec_with_huge_pages()  # as the command lines do (clothwm/hugepages.py)
     main()

@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from clothwm.hugepages import reexec_with_huge_pages  # noqa: E402
 import simcloth  # noqa: E402
 from simcloth import policies as P  # noqa: E402
 
@@ -99,4 +100,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    reexec_with_huge_pages()  # as the command lines do (clothwm/hugepages.py)
     main()

@@ -23,6 +23,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from clothwm.hugepages import reexec_with_huge_pages  # noqa: E402
 from planners.agents import MPCAgent, OracleAgent, ScriptedAgent  # noqa: E402
 from planners.cem import CEMConfig  # noqa: E402
 from planners.evaluate import run_episodes  # noqa: E402
@@ -128,4 +129,5 @@ def main():
 
 
 if __name__ == "__main__":
+    reexec_with_huge_pages()  # as the command lines do (clothwm/hugepages.py)
     main()

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import yaml
 
+from clothwm.hugepages import reexec_with_huge_pages
 import simcloth
 
 GARMENTS = {
@@ -138,4 +139,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    reexec_with_huge_pages()  # as the command lines do (clothwm/hugepages.py)
     main()

@@ -26,6 +26,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
+from clothwm.hugepages import reexec_with_huge_pages  # noqa: E402
 from worldmodel import data as wdata  # noqa: E402
 from worldmodel import parallel  # noqa: E402
 from worldmodel.config import load_config  # noqa: E402
@@ -170,5 +171,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    reexec_with_huge_pages()  # as the command lines do (clothwm/hugepages.py)
     np.set_printoptions(precision=4)
     sys.exit(main())

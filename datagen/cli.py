@@ -10,6 +10,7 @@ import json
 import sys
 
 from clothwm.config import ConfigError, load
+from clothwm.hugepages import reexec_with_huge_pages
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -107,6 +108,8 @@ def _info(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # a command line, not a call from Python (clothwm/hugepages.py)
+        reexec_with_huge_pages()
     from datagen.store import DatasetError
 
     args = _parser().parse_args(argv)

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from clothwm.hugepages import reexec_with_huge_pages
+
 FOLDS = {  # (source keypoint, destination keypoint) of the demo's fold, per garment
     "towel": ("corner_00", "corner_11"),
     "rect": ("corner_00", "corner_11"),
@@ -72,6 +74,8 @@ def demo(args) -> Path:
 
 
 def main(argv=None) -> int:
+    if argv is None:  # a command line, not a call from Python (clothwm/hugepages.py)
+        reexec_with_huge_pages()
     parser = argparse.ArgumentParser(prog="simcloth", description="Batched Warp cloth + MuJoCo gripper simulator.")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("demo", help="render a scripted crumple -> fold -> flatten episode to an H.264 mp4")

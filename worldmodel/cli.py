@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from clothwm.hugepages import reexec_with_huge_pages
+
 
 def _info(args):
     from worldmodel.config import load_config
@@ -40,6 +42,8 @@ def _eval(args):
 
 
 def main(argv=None) -> int:
+    if argv is None:  # a command line, not a call from Python (clothwm/hugepages.py)
+        reexec_with_huge_pages()
     p = argparse.ArgumentParser(prog="worldmodel", description="RSSM / TSSM world models for cloth")
     sub = p.add_subparsers(dest="cmd", required=True)
 
