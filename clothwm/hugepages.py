@@ -21,10 +21,13 @@ THP_MODE = Path("/sys/kernel/mm/transparent_hugepage/enabled")
 
 def huge_page_env(environ, thp_mode: str, libc: str) -> dict | None:
     """The environment to re-execute with, or None when there is nothing to gain: opted out, the tunable already
-    set, not glibc (``libc`` as ``os.confstr("CS_GNU_LIBC_VERSION")``, e.g. "glibc 2.36"), or the kernel's THP mode (the text of ``THP_MODE``, e.g. "always [madvise] never") is not
-    madvise (``always`` already backs large mappings with huge pages, ``never`` forbids them)."""
+    set, not glibc (``libc`` as ``os.confstr("CS_GNU_LIBC_VERSION")`` gives it, e.g. "glibc 2.36"), or the
+    kernel's THP mode (the text of ``THP_MODE``, e.g. "always [madvise] never") is not madvise: ``always``
+    already backs large mappings with huge pages, ``never`` forbids them."""
     tunables = environ.get("GLIBC_TUNABLES", "")
-    if environ.get(OPT_OUT) or TUNABLE in tunables.split(":") or not libc.startswith("glibc") or "[madvise]" not in thp_mode:
+    if environ.get(OPT_OUT) or TUNABLE in tunables.split(":"):
+        return None
+    if not libc.startswith("glibc") or "[madvise]" not in thp_mode:
         return None
     return dict(environ, GLIBC_TUNABLES=f"{tunables}:{TUNABLE}" if tunables else TUNABLE)
 
