@@ -9,8 +9,7 @@ from clothwm.hugepages import reexec_with_huge_pages
 
 
 def main(argv=None) -> int:
-    if argv is None:  # a command line, not a call from Python (clothwm/hugepages.py)
-        reexec_with_huge_pages()
+    reexec_with_huge_pages(argv)
     p = argparse.ArgumentParser(prog="clothwm", description="cloth flattening with world models, physics in the loop")
     sub = p.add_subparsers(dest="cmd", required=True)
     q = sub.add_parser("quickstart", help="tiny dataset -> RSSM + TSSM -> offline tables -> live eval, videos")

@@ -32,10 +32,11 @@ def huge_page_env(environ, thp_mode: str, libc: str) -> dict | None:
     return dict(environ, GLIBC_TUNABLES=f"{tunables}:{TUNABLE}" if tunables else TUNABLE)
 
 
-def reexec_with_huge_pages() -> None:
+def reexec_with_huge_pages(argv=None) -> None:
     """Re-execute this process's command line with :data:`TUNABLE` set, if that helps (see the module doc).
-    Call it first thing in a console script's ``main``, before anything is imported or printed."""
-    if sys.platform != "linux":
+    Call it first thing in a console script's ``main(argv)``, before anything is imported or printed; ``argv``
+    given means a call from Python, not a command line, which is never re-executed."""
+    if argv is not None or sys.platform != "linux":
         return
     try:
         mode, libc = THP_MODE.read_text(), os.confstr("CS_GNU_LIBC_VERSION") or ""

@@ -108,8 +108,7 @@ def _info(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    if argv is None:  # a command line, not a call from Python (clothwm/hugepages.py)
-        reexec_with_huge_pages()
+    reexec_with_huge_pages(argv)
     from datagen.store import DatasetError
 
     args = _parser().parse_args(argv)

@@ -36,8 +36,7 @@ def _video(args):
 
 
 def main(argv=None) -> int:
-    if argv is None:  # a command line, not a call from Python (clothwm/hugepages.py)
-        reexec_with_huge_pages()
+    reexec_with_huge_pages(argv)
     p = argparse.ArgumentParser(prog="planners", description="CEM-MPC agents and live closed-loop evaluation")
     sub = p.add_subparsers(dest="cmd", required=True)
     agent_help = "random | random_on_mask | oracle | NAME=RUN_DIR (RSSM/TSSM checkpoint); repeat for several"

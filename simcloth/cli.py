@@ -74,8 +74,7 @@ def demo(args) -> Path:
 
 
 def main(argv=None) -> int:
-    if argv is None:  # a command line, not a call from Python (clothwm/hugepages.py)
-        reexec_with_huge_pages()
+    reexec_with_huge_pages(argv)
     parser = argparse.ArgumentParser(prog="simcloth", description="Batched Warp cloth + MuJoCo gripper simulator.")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("demo", help="render a scripted crumple -> fold -> flatten episode to an H.264 mp4")

@@ -40,3 +40,7 @@ def test_a_command_line_reexecutes_itself_with_the_tunable():
     out = subprocess.run([sys.executable, "-c", code], env={**env, OPT_OUT: "1"}, capture_output=True, text=True,
                          check=True).stdout.splitlines()
     assert out == ["start []", "None []"]
+    in_python = code.replace("reexec_with_huge_pages()", "reexec_with_huge_pages(['x'])")  # a main(argv) call
+    out = subprocess.run([sys.executable, "-c", in_python], env=env, capture_output=True, text=True,
+                         check=True).stdout.splitlines()
+    assert out == ["start []", "None []"]

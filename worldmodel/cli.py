@@ -42,8 +42,7 @@ def _eval(args):
 
 
 def main(argv=None) -> int:
-    if argv is None:  # a command line, not a call from Python (clothwm/hugepages.py)
-        reexec_with_huge_pages()
+    reexec_with_huge_pages(argv)
     p = argparse.ArgumentParser(prog="worldmodel", description="RSSM / TSSM world models for cloth")
     sub = p.add_subparsers(dest="cmd", required=True)
 
