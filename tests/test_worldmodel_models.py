@@ -158,8 +158,8 @@ def test_shapes_and_decode(tiny):
     post, ctx = observe(images, actions, is_first)
     prior = imagine(ctx, actions[:, :K], jax.random.key(0))
     assert post["stoch"].shape[:2] == (B, T) and prior["deter"].shape[:2] == (B, K)
-    assert model.decode(prior).shape == (B, K, 64, 64, 3)
-    assert model.reward(post).shape == (B, T)
+    assert jax.jit(model.decode)(prior).shape == (B, K, 64, 64, 3)
+    assert jax.jit(model.reward)(post).shape == (B, T)
 
 
 def test_window_spanning_two_episodes_matches_second_alone(tiny):
@@ -217,9 +217,9 @@ def test_rssm_imagine_continues_observe():
     cfg = load_config(CONFIGS / "rssm-tiny.yaml").model
     model = build_model(cfg, seed=3)
     images, actions, is_first = _inputs(seed=2)
-    _, prior, _ = model.infer(images, actions, is_first)
-    _, ctx = model.observe(images[:, :-1], actions[:, :-1], is_first[:, :-1])
-    step = model.imagine(ctx, actions[:, -1:], None)
+    _, prior, _ = jax.jit(model.infer)(images, actions, is_first)
+    _, ctx = jax.jit(model.observe)(images[:, :-1], actions[:, :-1], is_first[:, :-1])
+    step = jax.jit(lambda c, a: model.imagine(c, a, None))(ctx, actions[:, -1:])
     _close(step["mean"][:, 0], prior["mean"][:, -1])
     _close(step["std"][:, 0], prior["std"][:, -1])
 
@@ -237,9 +237,9 @@ def test_bfloat16_compute_keeps_parameters_and_stays_close(name):
     leaves = lambda m: jax.tree.leaves(nnx.state(m, nnx.Param))  # noqa: E731
     assert all(a.dtype == jnp.float32 and np.array_equal(a, b) for a, b in zip(leaves(f32), leaves(b16)))
     images, actions, is_first = _inputs()
-    post32, _, _ = f32.infer(images, actions, is_first)
-    post16, _, _ = b16.infer(images, actions, is_first)
-    rec32, rec16 = f32.decode(post32), b16.decode(post16)
+    run = lambda m: jax.jit(lambda i, a, f: (lambda post: (post, m.decode(post)))(m.infer(i, a, f)[0]))  # noqa: E731
+    post32, rec32 = run(f32)(images, actions, is_first)
+    post16, rec16 = run(b16)(images, actions, is_first)
     assert rec16.dtype == jnp.float32 and post16["deter"].dtype == jnp.float32
     assert not np.array_equal(rec32, rec16)  # the bf16 path really ran
     _close(rec32, rec16, tol=0.05)
@@ -295,7 +295,7 @@ def test_cpu_transposed_conv_forms_have_the_library_gradients():
             return jnp.sum(w * layers.conv_transpose(nnx.merge(graphdef, params), x, 2, **kw) ** 2)
 
         graphdef, params = nnx.split(layer)
-        return jax.grad(f, argnums=(0, 1))(params, x)
+        return jax.jit(jax.grad(f, argnums=(0, 1)))(params, x)
 
     got, want = grads(cpu=True), grads(cpu=False)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
@@ -311,9 +311,11 @@ def test_cpu_decoder_in_pieces_equals_the_whole_batch(monkeypatch):
     graphdef, params = nnx.split(model)
     feats = jax.random.normal(jax.random.key(0), (2, 7, model.cfg.feature_dim))
 
-    def run(params):
-        out = nnx.merge(graphdef, params).decoder(feats)
-        return out, jax.grad(lambda p: jnp.sum(nnx.merge(graphdef, p).decoder(feats) ** 2))(params)
+    def run(params):  # jitted anew on each call: the piece size is read when tracing
+        def f(params):
+            out = nnx.merge(graphdef, params).decoder(feats)
+            return out, jax.grad(lambda p: jnp.sum(nnx.merge(graphdef, p).decoder(feats) ** 2))(params)
+        return jax.jit(f)(params)
 
     whole = run(params)
     monkeypatch.setattr(layers, "CPU_FRAMES_PER_PIECE", 3)  # 14 frames: 5 pieces, the last one padded

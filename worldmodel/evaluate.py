@@ -125,6 +125,17 @@ def _show(ax, img):
     ax.set_yticks([])
 
 
+def _reconstruct_and_imagine(model, cut: int):
+    """One jitted program (op by op, each small op would compile on its own): an episode's posterior
+    reconstructions, and the images imagined from ``cut`` with the recorded actions."""
+    def run(images, actions, is_first):
+        post, _ = model.observe(images, actions, is_first)
+        _, ctx = model.observe(images[:, :cut], actions[:, :cut], is_first[:, :cut])
+        return model.decode(post)[0], model.decode(model.imagine(ctx, actions[:, cut:cut + HORIZON], None))[0]
+
+    return jax.jit(run)
+
+
 def rollout_figure(models: dict, episodes_by_model: dict, path, episode: int = 0, cut: int = 3):
     """Figure 6.1-like PNG: ground truth (pick -> place arrows), then per model 3 posterior + 3 prior columns."""
     import matplotlib
@@ -154,10 +165,7 @@ def rollout_figure(models: dict, episodes_by_model: dict, path, episode: int = 0
     for i, name in enumerate(names, start=1):
         model, cfg = models[name]
         b = _episode_batch(jax.tree.map(lambda x: x[episode:episode + 1], episodes_by_model[name]), cfg.model.image)
-        post, _ = model.observe(b["images"], b["actions"], b["is_first"])
-        rec = model.decode(post)[0]
-        _, ctx = model.observe(b["images"][:, :cut], b["actions"][:, :cut], b["is_first"][:, :cut])
-        pri = model.decode(model.imagine(ctx, b["actions"][:, cut:cut + HORIZON], None))[0]
+        rec, pri = _reconstruct_and_imagine(model, cut)(b["images"], b["actions"], b["is_first"])
         for j, t in enumerate(steps):
             _show(axes[i, j], rec[t] if t < cut else pri[t - cut])
         axes[i, 0].set_ylabel(name, fontsize=7)
