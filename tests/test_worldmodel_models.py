@@ -282,13 +282,14 @@ def test_cpu_conv_forms_equal_the_library_layers(name):
     assert y.shape == (2, 64, 64, 3)
 
 
-def test_cpu_transposed_conv_forms_have_the_library_gradients():
-    """The col2im form's hand-written gradient equals the library layer's."""
+@pytest.mark.parametrize("k, h, w", [(6, 5, 4), (5, 1, 1)])
+def test_cpu_transposed_conv_forms_have_the_library_gradients(k, h, w):
+    """The col2im form's hand-written gradient, and the plain matmul of a 1x1 input, equal the library layer's."""
     from worldmodel import layers
 
-    layer = nnx.ConvTranspose(8, 3, (6, 6), strides=(2, 2), padding="VALID", rngs=nnx.Rngs(0))
-    x = jax.random.normal(jax.random.key(0), (2, 5, 4, 8))
-    w = jax.random.normal(jax.random.key(1), (2, 14, 12, 3))
+    layer = nnx.ConvTranspose(8, 3, (k, k), strides=(2, 2), padding="VALID", rngs=nnx.Rngs(0))
+    x = jax.random.normal(jax.random.key(0), (2, h, w, 8))
+    w = jax.random.normal(jax.random.key(1), (2, 2 * (h - 1) + k, 2 * (w - 1) + k, 3))
 
     def grads(**kw):
         def f(params, x):

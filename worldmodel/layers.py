@@ -190,6 +190,11 @@ def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = 
     dt = layer.dtype or x.dtype
     kernel = layer.kernel[...].astype(dt)
     k, _, cin, cout = kernel.shape
+    if x.shape[1:3] == (1, 1):  # a 1x1 map (the first decoder layer): out[a] = x . flip(kernel)[a], one matmul
+        # without the phases' zero taps (k5: 36 for 25; TSSM's layer forward + backward 1.5-2.4 -> 1.0 s)
+        w = kernel[::-1, ::-1].transpose(2, 0, 1, 3).reshape(cin, k * k * cout)
+        y = (x.reshape(-1, cin).astype(dt) @ w).reshape(-1, k, k, cout)
+        return y + layer.bias[...].astype(dt)
     J = -(-k // stride)  # taps per phase and axis
     # out[s*q + r] = sum_j x[q - j] * flip(kernel)[r + s*j]: per phase r a true convolution with a sub-kernel
     wf = jnp.pad(kernel[::-1, ::-1], ((0, J * stride - k), (0, J * stride - k), (0, 0), (0, 0)))
