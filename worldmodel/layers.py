@@ -26,9 +26,9 @@ def dropout(x, rate: float, key):
     return jnp.where(keep, x / (1.0 - rate), 0.0)
 
 
-# Frames per piece when the CPU backend runs the decoder piece by piece: small enough that a piece's im2col patches
-# stay in cache (RSSM decoder forward + backward over 2,500 frames: 10.7 s whole, 5.3-6.6 s in pieces of 10-125).
-# The encoder gains nothing from it.
+# Frames per piece when the CPU backend runs the decoder piece by piece, so each piece's col2im buffers stay small
+# (full TSSM update on the 2-core AMD CPU: 16.8 s and 8.3 GB peak memory in pieces of 50, 17.7-18.4 s and 17.7 GB
+# whole; docs/benchmarks.md). The encoder gains nothing from it.
 CPU_FRAMES_PER_PIECE = 50
 
 
