@@ -2,8 +2,8 @@
 
 XLA's CPU backend compiles at LLVM's -O0 here: the tests' tiny models spend most of their time compiling, not
 running (one tiny RSSM evaluation program: 14.7 s at the default level, 3.1 s at 0). Set before JAX starts a
-backend, and inherited by the command lines the tests run as subprocesses. Programs compute the same values at
-either level; only their speed differs, and no test measures speed.
+backend, and inherited by the command lines the tests run as subprocesses. An explicit level in XLA_FLAGS wins.
+Only compile and run speed change, and no test measures speed.
 """
 
 import os

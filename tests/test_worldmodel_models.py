@@ -237,9 +237,14 @@ def test_bfloat16_compute_keeps_parameters_and_stays_close(name):
     leaves = lambda m: jax.tree.leaves(nnx.state(m, nnx.Param))  # noqa: E731
     assert all(a.dtype == jnp.float32 and np.array_equal(a, b) for a, b in zip(leaves(f32), leaves(b16)))
     images, actions, is_first = _inputs()
-    run = lambda m: jax.jit(lambda i, a, f: (lambda post: (post, m.decode(post)))(m.infer(i, a, f)[0]))  # noqa: E731
-    post32, rec32 = run(f32)(images, actions, is_first)
-    post16, rec16 = run(b16)(images, actions, is_first)
+
+    def run(model):  # posterior and reconstruction, one jitted program
+        def f(images, actions, is_first):
+            post = model.infer(images, actions, is_first)[0]
+            return post, model.decode(post)
+        return jax.jit(f)(images, actions, is_first)
+
+    (post32, rec32), (post16, rec16) = run(f32), run(b16)
     assert rec16.dtype == jnp.float32 and post16["deter"].dtype == jnp.float32
     assert not np.array_equal(rec32, rec16)  # the bf16 path really ran
     _close(rec32, rec16, tol=0.05)
