@@ -188,25 +188,30 @@ def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = 
     if _library_layer(cpu):
         return layer(x)
     dt = layer.dtype or x.dtype
-    kernel = layer.kernel[...].astype(dt)
-    k, _, cin, cout = kernel.shape
+    x, flip = x.astype(dt), layer.kernel[...].astype(dt)[::-1, ::-1]
+    k, _, cin, cout = flip.shape
     if x.shape[1:3] == (1, 1):  # a 1x1 map (the first decoder layer): out[a] = x . flip(kernel)[a], one matmul
         # without the phases' zero taps (k5: 36 for 25; TSSM's layer forward + backward 1.5-2.4 -> 1.0 s)
-        w = kernel[::-1, ::-1].transpose(2, 0, 1, 3).reshape(cin, k * k * cout)
-        y = (x.reshape(-1, cin).astype(dt) @ w).reshape(-1, k, k, cout)
-        return y + layer.bias[...].astype(dt)
+        y = (x.reshape(-1, cin) @ flip.transpose(2, 0, 1, 3).reshape(cin, k * k * cout)).reshape(-1, k, k, cout)
+    else:
+        y = _subpixel(x, flip, stride)
+    return y + layer.bias[...].astype(dt)
+
+
+def _subpixel(x, flip, stride: int):
+    """The bias-free transposed convolution of ``x`` with the flipped kernel ``flip``, phase by phase (col2im)."""
+    k, _, cin, cout = flip.shape
     J = -(-k // stride)  # taps per phase and axis
     # out[s*q + r] = sum_j x[q - j] * flip(kernel)[r + s*j]: per phase r a true convolution with a sub-kernel
-    wf = jnp.pad(kernel[::-1, ::-1], ((0, J * stride - k), (0, J * stride - k), (0, 0), (0, 0)))
+    wf = jnp.pad(flip, ((0, J * stride - k), (0, J * stride - k), (0, 0), (0, 0)))
     sub = wf.reshape(J, stride, J, stride, cin, cout)[::-1, :, ::-1]  # (j_y, r_y, j_x, r_x, in, out), reversed
     sub = sub.transpose(0, 2, 4, 1, 3, 5).reshape(J, J, cin, stride * stride * cout)
     h, w = x.shape[1:3]
-    y = _scatter_conv(x.astype(dt), sub)
+    y = _scatter_conv(x, sub)
     n, qh, qw = y.shape[:3]
     y = y.reshape(n, qh, qw, stride, stride, cout).transpose(0, 1, 3, 2, 4, 5)
     y = y.reshape(n, qh * stride, qw * stride, cout)
-    y = y[:, : (h - 1) * stride + k, : (w - 1) * stride + k]
-    return y + layer.bias[...].astype(dt)
+    return y[:, : (h - 1) * stride + k, : (w - 1) * stride + k]
 
 
 class ConvDecoder(nnx.Module):
