@@ -104,11 +104,12 @@ def evaluate(cfg: EvalConfig, agents: list[str], out, progress: bool = True, vid
     window = cfg.steps + 1
     results: dict[str, dict] = {}
     curves: dict[str, dict] = {}
+    pairs: dict[str, list[dict]] = {}
     for si, s in enumerate(cfg.sets):
         evalset = build_set(cfg, si, out / f"evalset-{s.name}.json", log=log)
         env = env_for(cfg, si, len(evalset["keys"]))
         state0 = None
-        results[s.name], curves[s.name] = {}, {}
+        results[s.name], curves[s.name], recs = {}, {}, {}
         for spec, name in zip(agents, names):
             agent = make_agent(spec, env, cfg.cem, window, cfg.compute_dtype)
             producer = _producer(cfg, evalset, agent)
@@ -127,12 +128,14 @@ def evaluate(cfg: EvalConfig, agents: list[str], out, progress: bool = True, vid
                 log(f"  {s.name}/{name}: reusing {path}")
             results[s.name][name] = report.summarise(rec, evalset["tier"])
             curves[s.name][name] = rec["nc"].mean(0)
-    files = report.write(results, curves, out)
+            recs[name] = rec
+        pairs[s.name] = report.paired(recs, seed=cfg.seed)
+    files = report.write(results, curves, out, pairs)
     if videos:
         from planners.video import render_videos
 
         files += render_videos(cfg, out, names, reuse=True, log=log)
-    for line in report.markdown(results).splitlines():
+    for line in (report.markdown(results) + "\n" + report.paired_markdown(pairs)).splitlines():
         log(line)
     log("wrote " + ", ".join(str(f) for f in files))
     return results

@@ -11,6 +11,7 @@ import numpy as np
 COLUMNS = [  # (key, header, format)
     ("episodes", "episodes", "{:d}"),
     ("nc_final", "NC final", "{:.3f}"),
+    ("nc_final_se", "± s.e.", "{:.3f}"),
     ("nc_max", "NC max", "{:.3f}"),
     ("ni_final", "NI final", "{:.3f}"),
     ("ni_max", "NI max", "{:.3f}"),
@@ -33,6 +34,7 @@ def summarise(rec: dict, tiers: list[str] | None = None) -> dict:
         "episodes": int(nc.shape[0]),
         "nc_initial": float(nc[:, 0].mean()),
         "nc_final": float(nc[:, -1].mean()),
+        "nc_final_se": float(nc[:, -1].std(ddof=1) / np.sqrt(len(nc))) if len(nc) > 1 else 0.0,
         "nc_max": float(nc.max(1).mean()),
         "ni_final": float(ni[:, -1].mean()),
         "ni_max": float(ni.max(1).mean()),
@@ -49,6 +51,47 @@ def summarise(rec: dict, tiers: list[str] | None = None) -> dict:
         t = np.asarray(tiers)
         out["nc_final_by_tier"] = {k: float(nc[t == k, -1].mean()) for k in dict.fromkeys(tiers)}
     return out
+
+
+PAIRED_METRICS = {"nc_final": lambda nc: nc[:, -1], "nc_max": lambda nc: nc.max(1)}
+
+
+def paired(recs: dict[str, dict], resamples: int = 10_000, seed: int = 0) -> list[dict]:
+    """Every later-listed agent against every earlier one on the same initial states (episode i of both records
+    starts from the same state): the mean per-episode difference (later - earlier) of final and max-so-far NC, a
+    percentile-bootstrap 95 % interval over episodes, and the share of episodes the later agent ends higher.
+    Pairing removes the spread of the initial states, which unpaired standard errors would carry."""
+    names = list(recs)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for j, a in enumerate(names):
+        for b in names[:j]:
+            row = {"agent": a, "baseline": b}
+            n = len(recs[a]["nc"])
+            idx = rng.integers(0, n, (resamples, n))
+            for key, value in PAIRED_METRICS.items():
+                d = value(recs[a]["nc"]) - value(recs[b]["nc"])
+                lo, hi = np.percentile(d[idx].mean(1), [2.5, 97.5])
+                row[key] = {"diff": float(d.mean()), "ci95": [float(lo), float(hi)], "higher": float((d > 0).mean())}
+            rows.append(row)
+    return rows
+
+
+def paired_markdown(pairs: dict[str, list[dict]]) -> str:
+    lines = []
+    for set_name, rows in pairs.items():
+        if not rows:
+            continue
+        lines += [f"**{set_name}: paired differences** (same initial states; 95 % bootstrap intervals)", "",
+                  "| agent − baseline | NC final | 95 % interval | ends higher | NC max | 95 % interval |",
+                  "|---|---|---|---|---|---|"]
+        for r in rows:
+            f, m = r["nc_final"], r["nc_max"]
+            lines.append(f"| {r['agent']} − {r['baseline']} | {f['diff']:+.3f} | [{f['ci95'][0]:+.3f}, "
+                         f"{f['ci95'][1]:+.3f}] | {f['higher']:.0%} | {m['diff']:+.3f} | [{m['ci95'][0]:+.3f}, "
+                         f"{m['ci95'][1]:+.3f}] |")
+        lines.append("")
+    return "\n".join(lines)
 
 
 def _fmt(fmt: str, v) -> str:
@@ -84,10 +127,11 @@ def plot(curves: dict[str, dict], path: Path) -> None:
     plt.close(fig)
 
 
-def write(results: dict[str, dict], curves: dict[str, dict], out: Path) -> list[Path]:
-    """results.json, results.csv, results.md and nc_per_step.png under ``out``."""
+def write(results: dict[str, dict], curves: dict[str, dict], out: Path, pairs: dict[str, list[dict]]) -> list[Path]:
+    """results.json, results.csv, results.md (with the paired differences), paired.json and nc_per_step.png."""
     out.mkdir(parents=True, exist_ok=True)
-    files = [out / "results.json", out / "results.csv", out / "results.md", out / "nc_per_step.png"]
+    files = [out / "results.json", out / "results.csv", out / "results.md", out / "paired.json",
+             out / "nc_per_step.png"]
     files[0].write_text(json.dumps(results, indent=1))
     with files[1].open("w", newline="") as f:
         w = csv.writer(f)
@@ -96,6 +140,7 @@ def write(results: dict[str, dict], curves: dict[str, dict], out: Path) -> list[
         for set_name, agents in results.items():
             for name, row in agents.items():
                 w.writerow([set_name, name] + ["" if row[k] is None else row[k] for k in keys])
-    files[2].write_text(markdown(results))
-    plot(curves, files[3])
+    files[2].write_text(markdown(results) + "\n" + paired_markdown(pairs))
+    files[3].write_text(json.dumps(pairs, indent=1))
+    plot(curves, files[4])
     return files

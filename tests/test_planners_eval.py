@@ -130,9 +130,15 @@ def test_tiny_live_eval_end_to_end(runs, tmp_path):
         assert recs[n]["actions"].shape == (3, cfg.steps, 4) and recs[n]["nc"].shape == (3, cfg.steps + 1)
     assert recs["tssm"]["imagined"].shape == (3, cfg.steps, 64, 64, 3)
     assert res["oracle"]["nc_final"] > res["random"]["nc_final"]
-    for f in ("results.json", "results.csv", "results.md", "nc_per_step.png"):
+    for f in ("results.json", "results.csv", "results.md", "paired.json", "nc_per_step.png"):
         assert (out / f).stat().st_size > 0
     assert "| oracle |" in (out / "results.md").read_text()
+    pairs = {(r["agent"], r["baseline"]): r for r in json.loads((out / "paired.json").read_text())["main"]}
+    assert len(pairs) == 6  # every later agent against every earlier one
+    gain = pairs["oracle", "random"]["nc_final"]
+    assert np.isclose(gain["diff"], res["oracle"]["nc_final"] - res["random"]["nc_final"])
+    assert gain["ci95"][0] <= gain["diff"] <= gain["ci95"][1]
+    assert "| tssm − rssm |" in (out / "results.md").read_text()
     # videos: random is one panel wide, MPC agents show the imagined observation beside the real one
     v_random, v_tssm = read_mp4(out / "videos" / "random-main-ep0.mp4"), read_mp4(out / "videos" / "tssm-main-ep0.mp4")
     size = cfg.video.size
