@@ -135,7 +135,7 @@ def evaluate(cfg: EvalConfig, agents: list[str], out, progress: bool = True, vid
         from planners.video import render_videos
 
         files += render_videos(cfg, out, names, reuse=True, log=log)
-    for line in (report.markdown(results) + "\n" + report.paired_markdown(pairs)).splitlines():
+    for line in report.markdown(results, pairs).splitlines():
         log(line)
     log("wrote " + ", ".join(str(f) for f in files))
     return results

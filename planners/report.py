@@ -77,7 +77,7 @@ def paired(recs: dict[str, dict], resamples: int = 10_000, seed: int = 0) -> lis
     return rows
 
 
-def paired_markdown(pairs: dict[str, list[dict]]) -> str:
+def _paired_markdown(pairs: dict[str, list[dict]]) -> list[str]:
     lines = []
     for set_name, rows in pairs.items():
         if not rows:
@@ -91,14 +91,15 @@ def paired_markdown(pairs: dict[str, list[dict]]) -> str:
                          f"{f['ci95'][1]:+.3f}] | {f['higher']:.0%} | {m['diff']:+.3f} | [{m['ci95'][0]:+.3f}, "
                          f"{m['ci95'][1]:+.3f}] |")
         lines.append("")
-    return "\n".join(lines)
+    return lines
 
 
 def _fmt(fmt: str, v) -> str:
     return "–" if v is None else fmt.format(v)
 
 
-def markdown(results: dict[str, dict]) -> str:
+def markdown(results: dict[str, dict], pairs: dict[str, list[dict]] | None = None) -> str:
+    """The per-agent tables, then (given ``pairs`` from :func:`paired`) the paired differences."""
     lines = []
     for set_name, agents in results.items():
         lines += [f"**{set_name}**", "", "| agent | " + " | ".join(h for _, h, _ in COLUMNS) + " |",
@@ -106,7 +107,7 @@ def markdown(results: dict[str, dict]) -> str:
         for name, row in agents.items():
             lines.append(f"| {name} | " + " | ".join(_fmt(f, row[k]) for k, _, f in COLUMNS) + " |")
         lines.append("")
-    return "\n".join(lines)
+    return "\n".join(lines + _paired_markdown(pairs or {}))
 
 
 def plot(curves: dict[str, dict], path: Path) -> None:
@@ -140,7 +141,7 @@ def write(results: dict[str, dict], curves: dict[str, dict], out: Path, pairs: d
         for set_name, agents in results.items():
             for name, row in agents.items():
                 w.writerow([set_name, name] + ["" if row[k] is None else row[k] for k in keys])
-    files[2].write_text(markdown(results) + "\n" + paired_markdown(pairs))
+    files[2].write_text(markdown(results, pairs))
     files[3].write_text(json.dumps(pairs, indent=1))
     plot(curves, files[4])
     return files

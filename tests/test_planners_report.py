@@ -5,16 +5,12 @@ import numpy as np
 from planners import report
 
 
-def _rec(nc):
-    nc = np.asarray(nc, float)
-    return {"nc": nc}
-
-
 def test_paired_differences_and_intervals():
     rng = np.random.default_rng(0)
     start = rng.uniform(0.3, 0.7, (40, 1))  # the shared initial states, widely spread
     base = np.concatenate([start, start + 0.1], 1)
-    recs = {"rssm": _rec(base), "tssm": _rec(base + [0.0, 0.05]), "mixed": _rec(base + [[0, 0.05], [0, -0.05]] * 20)}
+    recs = {"rssm": {"nc": base}, "tssm": {"nc": base + [0.0, 0.05]},
+            "mixed": {"nc": base + [[0, 0.05], [0, -0.05]] * 20}}
     rows = {(r["agent"], r["baseline"]): r for r in report.paired(recs)}
     assert set(rows) == {("tssm", "rssm"), ("mixed", "rssm"), ("mixed", "tssm")}  # later minus earlier
     better = rows["tssm", "rssm"]["nc_final"]
@@ -25,7 +21,7 @@ def test_paired_differences_and_intervals():
     assert rows["mixed", "tssm"]["nc_final"]["diff"] < 0
     assert np.isclose(rows["tssm", "rssm"]["nc_max"]["diff"], 0.05)  # max-so-far: the last step here
     assert report.paired(recs) == report.paired(recs)  # seeded bootstrap
-    text = report.paired_markdown({"main": report.paired(recs)})
+    text = report.markdown({"main": {}}, {"main": report.paired(recs)})
     assert "| tssm − rssm | +0.050 | [+0.050, +0.050] | 100% |" in text
 
 
