@@ -1,8 +1,8 @@
 """Cross-entropy method over pick-and-place plans: one jitted function, a fixed population, explicit keys.
 
 A plan is (horizon, 4) actions (pick u, pick v, place u, place v) in [-1, 1]. Each iteration draws ``population``
-candidates from a diagonal Gaussian, clips them to [-1, 1], scores them with ``cost_fn``, and refits the Gaussian
-to the ``elites`` cheapest *valid* candidates. Invalid candidates (first pick off the cloth mask) never become
+candidates from a diagonal Gaussian, clips them to [-action_limit, action_limit] (ClothMaskPick: 1), scores them
+with ``cost_fn``, and refits the Gaussian to the ``elites`` cheapest *valid* candidates. Invalid candidates (first pick off the cloth mask) never become
 elites; when fewer than ``elites`` are valid, all valid ones are used; when none is, the Gaussian is kept.
 ClothMaskPick drops invalid candidates, so its population shrinks; keeping it fixed and masking is the same
 selection with static shapes (REFERENCE §6). The result is the clipped mean of the last Gaussian -- unless its
@@ -35,6 +35,10 @@ class CEMConfig:
     warm_start: bool = False  # start from the previous plan shifted by one step instead of mean 0
     sample_imagination: bool = False  # score candidates on sampled (True) or mean (False) prior states
     unroll: int = 1  # iterations per trip of the compiled loop: fewer trips and fusion across them (a GPU knob)
+    # Candidates and the plan are clipped to [-action_limit, action_limit]. ClothMaskPick uses 1; the eval configs
+    # use 0.7, the box every scripted policy of our datasets acts in (simcloth.policies.ACTION_LIMIT, where the
+    # reward starts to penalise): a model never trained beyond it only extrapolates there.
+    action_limit: float = 1.0
 
     def __post_init__(self):
         check(self.population >= 2, "population", "must be >= 2")
@@ -43,6 +47,7 @@ class CEMConfig:
         check(self.horizon >= 1, "horizon", "must be >= 1")
         check(self.init_std > 0, "init_std", "must be > 0")
         check(self.unroll >= 1, "unroll", "must be >= 1")
+        check(0.0 < self.action_limit <= 1.0, "action_limit", "must be in (0, 1]")
 
     @property
     def elites(self) -> int:
@@ -104,13 +109,14 @@ def cem(cost_fn: Callable, key, cfg: CEMConfig, mask=None, mean=None):
     mean = jnp.zeros(shape) if mean is None else jnp.asarray(mean, jnp.float32).reshape(shape)
     std = jnp.full(shape, cfg.init_std)
     constrained = mask is not None and cfg.off_mask != "allow"
+    lim = cfg.action_limit
     table = nearest_cloth_pixel(mask) if mask is not None and cfg.off_mask == "snap" else None
 
     def iteration(carry, key):
         mean, std, best, best_cost = carry
         k1, k2, k3 = jax.random.split(key, 3)
         cand = mean + std * jax.random.normal(k1, (cfg.population,) + shape)
-        cand = jnp.clip(cand, -1.0, 1.0)
+        cand = jnp.clip(cand, -lim, lim)
         if mask is not None and cfg.pick_sampling == "mask":
             cand = cand.at[:, 0, :2].set(_sample_mask_picks(k2, mask, mean[0, :2], std[0, :2], cfg.population))
         if table is not None:
@@ -128,9 +134,9 @@ def cem(cost_fn: Callable, key, cfg: CEMConfig, mask=None, mean=None):
         return (mean, std, best, jnp.where(better, cost[i], best_cost)), valid.sum()
 
     keys = jax.random.split(key, cfg.iterations)
-    init = (mean, std, jnp.clip(mean, -1.0, 1.0), jnp.asarray(jnp.inf))
+    init = (mean, std, jnp.clip(mean, -lim, lim), jnp.asarray(jnp.inf))
     (mean, std, best, best_cost), n_valid = jax.lax.scan(iteration, init, keys, unroll=cfg.unroll)
-    plan = jnp.clip(mean, -1.0, 1.0)
+    plan = jnp.clip(mean, -lim, lim)
     if constrained:
         # The mean of on-cloth picks can fall off a non-convex mask: then return the best valid candidate seen.
         off = ~on_mask(mask, plan[None, 0, :2])[0] & jnp.isfinite(best_cost)

@@ -66,6 +66,22 @@ def test_matches_numpy_reference(masked):
     np.testing.assert_allclose(np.asarray(ours), ref, atol=1e-4)
 
 
+def test_action_limit_bounds_every_candidate_and_the_plan():
+    far = jnp.array([[0.9, -0.95, 0.8, 0.0]])  # the optimum lies outside the box
+    seen = []
+
+    def cost(c, k):
+        jax.debug.callback(lambda x: seen.append(np.asarray(x)), c)  # every candidate scored
+        return jnp.sum((c - far) ** 2, axis=(1, 2))
+
+    plan, _ = cem(cost, jax.random.key(0), CEMConfig(population=200, iterations=6, action_limit=0.7))
+    jax.effects_barrier()
+    assert len(seen) == 6 and max(float(np.abs(c).max()) for c in seen) <= 0.7
+    np.testing.assert_allclose(np.asarray(plan[0]), [0.7, -0.7, 0.7, 0.0], atol=0.05)
+    free, _ = cem(cost, jax.random.key(0), CEMConfig(population=200, iterations=6))
+    assert float(np.abs(free).max()) > 0.75  # the default (ClothMaskPick) box is [-1, 1]
+
+
 def test_mask_keeps_picks_on_cloth_even_when_cost_prefers_off_cloth():
     mask = _mask()
     cfg = CEMConfig(population=300, iterations=8)

@@ -10,5 +10,5 @@ sets:
   - {name: trousers, garment: trousers, episodes: 40, candidates: 120}
   - {name: dress, garment: dress, episodes: 40, candidates: 120}
 sim: {}
-cem: {population: 5000, iterations: 100, elite_fraction: 0.1, horizon: 1}
+cem: {population: 5000, iterations: 100, elite_fraction: 0.1, horizon: 1, action_limit: 0.7}
 video: {episodes: [0], size: 256, fps: 12, every: 4}

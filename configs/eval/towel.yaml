@@ -6,5 +6,5 @@ tiers: [0.45, 0.65]          # initial NC: hard < 0.45 <= medium < 0.65 <= easy
 sets:
   - {name: main, episodes: 40, candidates: 120, select: spread}
 sim: {}                      # simcloth.make_env overrides (must match the data the models were trained on)
-cem: {population: 5000, iterations: 100, elite_fraction: 0.1, horizon: 1}   # ClothMaskPick-MPC
+cem: {population: 5000, iterations: 100, elite_fraction: 0.1, horizon: 1, action_limit: 0.7}  # ClothMaskPick-MPC in our data's action box
 video: {episodes: [0], size: 256, fps: 12, every: 4}
