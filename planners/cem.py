@@ -2,8 +2,9 @@
 
 A plan is (horizon, 4) actions (pick u, pick v, place u, place v) in [-1, 1]. Each iteration draws ``population``
 candidates from a diagonal Gaussian, clips them to [-action_limit, action_limit] (ClothMaskPick: 1), scores them
-with ``cost_fn``, and refits the Gaussian to the ``elites`` cheapest *valid* candidates. Invalid candidates (first pick off the cloth mask) never become
-elites; when fewer than ``elites`` are valid, all valid ones are used; when none is, the Gaussian is kept.
+with ``cost_fn``, and refits the Gaussian to the ``elites`` cheapest *valid* candidates. Invalid candidates (first
+pick off the cloth mask) never become elites; when fewer than ``elites`` are valid, all valid ones are used; when
+none is, the Gaussian is kept.
 ClothMaskPick drops invalid candidates, so its population shrinks; keeping it fixed and masking is the same
 selection with static shapes (REFERENCE §6). The result is the clipped mean of the last Gaussian -- unless its
 pick is off the mask (the mask need not be convex), when the cheapest valid candidate seen is returned instead.
