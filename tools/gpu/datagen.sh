@@ -8,13 +8,24 @@
 #
 # Environment: DATA (default /tmp/towel50k), EPISODES (default 2560 = 51,200 transitions), SEGMENT (episodes per
 # segment = simulator batch, default 512), SIM=0 skips the simulator benchmark, SIM_REPEATS (default 2), SOLVER
-# (cloth.solver for both, default: the config's, i.e. auto).
+# (cloth.solver for both, default: the config's, i.e. auto; "fastest": the variant with the most transitions/s in
+# $OUT/sim.jsonl, written by tools/gpu/solver.sh earlier in the same call).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/dg}; D=${DATA:-/tmp/towel50k}; EPISODES=${EPISODES:-2560}; SEGMENT=${SEGMENT:-512}
 END=$(( $(date +%s) + ${1:-420} ))
+CLOTH=()  # cloth.* settings for the benchmark (--cloth K=V ...) and the dataset (--set sim.cloth.K=V each)
+if [ "${SOLVER:-}" = fastest ]; then  # a variant label of solver.sh: split, fused-256, resident-128, ...
+  best=$(python3 -c "import json, sys; r = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]; \
+print(max(r, key=lambda x: x['transitions_per_s'])['variant'])" "$OUT/sim.jsonl") || exit 1
+  echo "fastest solver in $OUT/sim.jsonl: $best"
+  SOLVER=${best%-*}
+  [ "$best" != "$SOLVER" ] && CLOTH+=(solver_threads="${best##*-}")
+fi
+[ -n "${SOLVER:-}" ] && CLOTH+=(solver="$SOLVER")
 SOLVER_ARGS=(); SOLVER_SET=()
-[ -n "${SOLVER:-}" ] && SOLVER_ARGS=(--cloth solver="$SOLVER") && SOLVER_SET=(sim.cloth.solver="$SOLVER")
+[ ${#CLOTH[@]} -gt 0 ] && SOLVER_ARGS=(--cloth "${CLOTH[@]}")
+for kv in "${CLOTH[@]}"; do SOLVER_SET+=(--set "sim.cloth.$kv"); done
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 if [ "${SIM:-1}" != 0 ]; then
