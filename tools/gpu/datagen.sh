@@ -9,7 +9,7 @@
 # Environment: DATA (default /tmp/towel50k), EPISODES (default 2560 = 51,200 transitions), SEGMENT (episodes per
 # segment = simulator batch, default 512), SIM=0 skips the simulator benchmark, SIM_REPEATS (default 2), SOLVER
 # (cloth.solver for both, default: the config's, i.e. auto; "fastest": the variant with the most transitions/s in
-# $OUT/sim.jsonl, written by tools/gpu/solver.sh earlier in the same call).
+# $SIM_JSONL, default $OUT/sim.jsonl, i.e. tools/gpu/solver.sh's results of the same call).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/dg}; D=${DATA:-/tmp/towel50k}; EPISODES=${EPISODES:-2560}; SEGMENT=${SEGMENT:-512}
@@ -17,8 +17,8 @@ END=$(( $(date +%s) + ${1:-420} ))
 CLOTH=()  # cloth.* settings for the benchmark (--cloth K=V ...) and the dataset (--set sim.cloth.K=V each)
 if [ "${SOLVER:-}" = fastest ]; then  # a variant label of solver.sh: split, fused-256, resident-128, ...
   best=$(python3 -c "import json, sys; r = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]; \
-print(max(r, key=lambda x: x['transitions_per_s'])['variant'])" "$OUT/sim.jsonl") || exit 1
-  echo "fastest solver in $OUT/sim.jsonl: $best"
+print(max(r, key=lambda x: x['transitions_per_s'])['variant'])" "${SIM_JSONL:-$OUT/sim.jsonl}") || exit 1
+  echo "fastest solver in ${SIM_JSONL:-$OUT/sim.jsonl}: $best"
   SOLVER=${best%-*}
   [ "$best" != "$SOLVER" ] && CLOTH+=(solver_threads="${best##*-}")
 fi
