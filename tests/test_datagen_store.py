@@ -316,7 +316,7 @@ def test_cli_run_verify_info(tmp_path):
     assert r.returncode == 1 and "not a dataset" in r.stderr
 
 
-@pytest.mark.parametrize("name", ["tiny", "towel", "longsleeve", "garments"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in (REPO / "configs/datagen").glob("*.yaml")))
 def test_shipped_configs_load(name):
     from clothwm.config import load
 

@@ -151,6 +151,14 @@ def test_tiny_live_eval_end_to_end(runs, tmp_path):
     assert again == res
 
 
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "configs" / "eval").glob("*.yaml")))
+def test_shipped_configs_load(name):
+    cfg = eval_config(ROOT / "configs" / "eval" / f"{name}.yaml")
+    for s in cfg.sets:  # the simulator accepts the config's overrides for every set's garment
+        env = simcloth.env_config(s.garment or cfg.garment, num_envs=1, **cfg.sim)
+        assert simcloth.garments.make_garment(env.garment, env.garment_params).num_particles > 0
+
+
 def test_cli_reports_bad_agent_and_config(tmp_path, capsys):
     assert cli.main(["eval", "--config", str(TINY), "--agent", "bogus", "--out", str(tmp_path)]) == 2
     assert "unknown agent" in capsys.readouterr().err
