@@ -60,15 +60,15 @@ def paired(recs: dict[str, dict], resamples: int = 10_000, seed: int = 0) -> lis
     """Every later-listed agent against every earlier one on the same initial states (episode i of both records
     starts from the same state): the mean per-episode difference (later - earlier) of final and max-so-far NC, a
     percentile-bootstrap 95 % interval over episodes, and the share of episodes the later agent ends higher.
-    Pairing removes the spread of the initial states, which unpaired standard errors would carry."""
+    Pairing removes the spread of the initial states, which unpaired standard errors would carry. Every pair uses
+    the same resamples, so its interval does not depend on which other agents were evaluated."""
     names = list(recs)
-    rng = np.random.default_rng(seed)
     rows = []
     for j, a in enumerate(names):
         for b in names[:j]:
             row = {"agent": a, "baseline": b}
             n = len(recs[a]["nc"])
-            idx = rng.integers(0, n, (resamples, n))
+            idx = np.random.default_rng(seed).integers(0, n, (resamples, n))
             for key, value in PAIRED_METRICS.items():
                 d = value(recs[a]["nc"]) - value(recs[b]["nc"])
                 lo, hi = np.percentile(d[idx].mean(1), [2.5, 97.5])

@@ -21,6 +21,10 @@ def test_paired_differences_and_intervals():
     assert rows["mixed", "tssm"]["nc_final"]["diff"] < 0
     assert np.isclose(rows["tssm", "rssm"]["nc_max"]["diff"], 0.05)  # max-so-far: the last step here
     assert report.paired(recs) == report.paired(recs)  # seeded bootstrap
+    # a pair's interval does not depend on the other agents evaluated alongside
+    noisy = {"nc": base + rng.normal(0.0, 0.05, base.shape)}
+    among = {(r["agent"], r["baseline"]): r for r in report.paired({**recs, "noisy": noisy})}
+    assert report.paired({"rssm": recs["rssm"], "noisy": noisy}) == [among["noisy", "rssm"]]
     text = report.markdown({"main": {}}, {"main": report.paired(recs)})
     assert "| tssm − rssm | +0.050 | [+0.050, +0.050] | 100% |" in text
 
