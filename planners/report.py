@@ -63,12 +63,13 @@ def paired(recs: dict[str, dict], resamples: int = 10_000, seed: int = 0) -> lis
     Pairing removes the spread of the initial states, which unpaired standard errors would carry. Every pair uses
     the same resamples, so its interval does not depend on which other agents were evaluated."""
     names = list(recs)
-    rows = []
+    if len(names) < 2:
+        return []
+    rows, n = [], len(recs[names[0]]["nc"])  # every record holds the same episodes
+    idx = np.random.default_rng(seed).integers(0, n, (resamples, n))
     for j, a in enumerate(names):
         for b in names[:j]:
             row = {"agent": a, "baseline": b}
-            n = len(recs[a]["nc"])
-            idx = np.random.default_rng(seed).integers(0, n, (resamples, n))
             for key, value in PAIRED_METRICS.items():
                 d = value(recs[a]["nc"]) - value(recs[b]["nc"])
                 lo, hi = np.percentile(d[idx].mean(1), [2.5, 97.5])
