@@ -5,6 +5,7 @@ Writes, under the output directory::
     evalset-<set>.json              the initial states (key data, initial NC, tier)
     records/<set>/<agent>.npz       per-episode actions, metrics at every observation, planning times (+ imagined)
     records/<set>/<agent>.json      what produced the record (agent spec, checkpoint step, config fingerprint)
+    records/<set>/<agent>.film.npz  the video episodes' cloth and jaw poses during the run (first set only)
     results.json / .csv / .md       per agent and set: final and max-so-far NC, NI, IoU, success, ms/action
     nc_per_step.png                 mean NC per step, all agents
     videos/<agent>-<set>-ep<i>.mp4  real episode (pick -> place arrows, NC) beside the imagined next observation
@@ -27,6 +28,7 @@ from planners import report
 from planners.agents import MPCAgent, check_spec, make_agent
 from planners.config import EvalConfig
 from planners.evalset import build_set, env_for, set_keys
+from planners.film import Film
 
 METRICS = ("nc", "ni", "iou", "coverage", "success", "reward", "keypoints_visible")
 
@@ -35,18 +37,27 @@ def observation(state) -> dict:
     return {**state.obs, "state": state}
 
 
-def run_episodes(env, agent, state, steps: int, key, desc: str = "", progress: bool = True) -> dict:
-    """Run ``agent`` for ``steps`` actions from the batched ``state``; the per-episode record (NumPy arrays)."""
+def run_episodes(env, agent, state, steps: int, key, desc: str = "", progress: bool = True,
+                 film: Film | None = None) -> dict:
+    """Run ``agent`` for ``steps`` actions from the batched ``state``; the per-episode record (NumPy arrays).
+
+    With ``film``, the poses of its episodes are recorded into it along the way (same physics as without).
+    """
     obs = observation(state)
     agent.reset(obs)
     hist = {m: [np.asarray(state.metrics[m])] for m in METRICS}
     actions, plan_s, imagined = [], [], []
+    if film is not None:
+        film.start(state)
     for t in tqdm(range(steps), desc=desc, unit="step", disable=not progress, leave=False):
         t0 = time.perf_counter()
         a, info = agent.act(obs, jax.random.fold_in(key, t))
         a = np.asarray(a, np.float32)
         plan_s.append(time.perf_counter() - t0)
-        state = env.step(state, a)
+        if film is None:
+            state = env.step(state, a)
+        else:
+            state = film.step(env, state, a)
         obs = observation(state)
         actions.append(a)
         if "imagined" in info:
@@ -120,8 +131,12 @@ def evaluate(cfg: EvalConfig, agents: list[str], out, progress: bool = True, vid
                     state0 = env.reset(set_keys(evalset))
                 t0 = time.time()
                 key = jax.random.fold_in(jax.random.key(cfg.seed), 1000 + si)
-                rec = run_episodes(env, agent, state0, cfg.steps, key, desc=f"{s.name}/{name}", progress=progress)
+                film = Film(cfg.video.episodes, cfg.video.every) if videos and si == 0 else None
+                rec = run_episodes(env, agent, state0, cfg.steps, key, desc=f"{s.name}/{name}", progress=progress,
+                                   film=film)
                 _save_record(path, rec, producer, evalset)
+                if film is not None:
+                    film.save(path.with_suffix(".film.npz"))
                 log(f"  {s.name}/{name}: {len(evalset['keys'])} episodes x {cfg.steps} actions in "
                     f"{time.time() - t0:.0f} s, final NC {rec['nc'][:, -1].mean():.3f}")
             else:

@@ -1,9 +1,11 @@
-"""Episode videos from evaluation records: the episode is re-executed from its initial key and recorded actions.
+"""Episode videos from evaluation records.
 
-The whole eval batch is re-executed (the same batch size as the eval: XLA may round a batch of another size
-differently, and cloth contact amplifies one ulp), which is bit-identical on the CPU; on a GPU,
-self-collision's atomics may make a replay drift slightly, so the caption shows the recorded NC and a warning is
-printed when the replay's final NC differs by more than 0.01.
+The poses come from the episode's film (recorded during the live eval, ``planners.film``) when there is one,
+and are otherwise re-executed from the episode's initial key and recorded actions. A replay re-executes the
+whole eval batch (the same batch size as the eval: XLA may round a batch of another size differently, and cloth
+contact amplifies one ulp), which is bit-identical on the CPU; on a GPU, self-collision's atomics may make a
+replay drift slightly, so the caption shows the recorded NC and a warning is printed when the replay's final NC
+differs by more than 0.01.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from planners import film
 from planners.config import EvalConfig
 from planners.evalset import env_for, set_keys
 from simcloth import video
@@ -23,20 +26,34 @@ def _panel(img: np.ndarray, size: int, text: str) -> np.ndarray:
     return video.caption(cv2.resize(img, (size, size), interpolation=cv2.INTER_NEAREST), text)
 
 
-def episode_frames(cfg: EvalConfig, envs: tuple, evalset: dict, rec: dict, episode: int, label: str,
-                   log=print) -> np.ndarray:
-    """(F, size, size or 2·size, 3) uint8 frames of one recorded episode.
-
-    ``envs``: the eval set's env with one env per episode (a batch of another size may round differently) and
-    one with a single env, which renders the episode (rendering is a pure function of the pose).
-    """
-    v = cfg.video
-    env, view = envs
+def replay_poses(env, evalset: dict, rec: dict, episode: int, every: int, log=print) -> film.Poses:
+    """The episode's poses by re-executing the eval batch (``env``: one env per episode) from its keys."""
     state = env.reset(set_keys(evalset))
+    one = slice(episode, episode + 1)
+    pose = lambda s: (np.asarray(s.x[one]), np.asarray(s.info["gripper_tip"][one]),
+                      np.asarray(s.info["gripper_gap"][one]))
+    start, steps = pose(state), []
+    for t in range(rec["actions"].shape[1]):
+        state, r = env.step_with_frames(state, rec["actions"][:, t], every=every, envs=[episode])
+        steps.append([(r["positions"][f], r["tip"][f], r["gap"][f]) for f in range(len(r["positions"]))])
+    got, want = float(state.metrics["nc"][episode]), float(rec["nc"][episode, -1])
+    if abs(got - want) > 0.01:
+        log(f"  note: replayed episode {episode} ends at NC {got:.3f}, recorded {want:.3f} (non-deterministic "
+            "device?)")
+    return film.Poses({k: x[one] for k, x in state.params.items()}, start, steps, pose(state))
+
+
+def episode_frames(cfg: EvalConfig, view, poses: film.Poses, rec: dict, episode: int, label: str) -> np.ndarray:
+    """(F, size, size or 2·size, 3) uint8 frames of one recorded episode, rendered by ``view`` (an env of the
+    eval set's garment with a single env: rendering is a pure function of the pose)."""
+    v = cfg.video
     actions, nc = rec["actions"], rec["nc"][episode]
     imagined = rec.get("imagined")
-    params = {k: x[episode : episode + 1] for k, x in state.params.items()}
     frames = []
+
+    def render(pose):
+        x, tip, gap = pose
+        return np.asarray(view.render_frame(poses.params, x, tip, gap, size=v.size, supersample=1))[0]
 
     def add(img, action, text, pred=None, pred_text=""):
         img = video.caption(video.draw_action(img, action) if action is not None else img, text)
@@ -45,28 +62,17 @@ def episode_frames(cfg: EvalConfig, envs: tuple, evalset: dict, rec: dict, episo
             img = np.concatenate([img, side], 1)
         frames.append(img)
 
-    def still(s):
-        tip, gap = s.info["gripper_tip"][episode : episode + 1], s.info["gripper_gap"][episode : episode + 1]
-        return np.asarray(view.render_frame(params, s.x[episode : episode + 1], tip, gap, size=v.size,
-                                           supersample=1))[0]
-
+    first = render(poses.start)
     for _ in range(v.fps // 2):
-        add(still(state), None, f"{label}  start  NC {nc[0]:.2f}")
-    for t in range(actions.shape[1]):
-        a = actions[episode, t]
-        new, r = env.step_with_frames(state, actions[:, t], every=v.every, envs=[episode])
+        add(first, None, f"{label}  start  NC {nc[0]:.2f}")
+    for t, step in enumerate(poses.steps):
         pred = None if imagined is None else imagined[episode, t]
-        for f in range(len(r["positions"])):
-            img = np.asarray(view.render_frame(params, r["positions"][f], r["tip"][f], r["gap"][f],
-                                              size=v.size, supersample=1))[0]
-            add(img, a, f"{label}  {t + 1}/{actions.shape[1]}  NC {nc[t]:.2f}", pred, "imagined next")
-        state = new
+        for pose in step:
+            add(render(pose), actions[episode, t], f"{label}  {t + 1}/{actions.shape[1]}  NC {nc[t]:.2f}", pred,
+                "imagined next")
+    last = render(poses.end)
     for _ in range(v.fps):
-        add(still(state), None, f"{label}  done  NC {nc[-1]:.2f}")
-    got = float(state.metrics["nc"][episode])
-    if abs(got - nc[-1]) > 0.01:
-        log(f"  note: replayed episode {episode} ends at NC {got:.3f}, recorded {nc[-1]:.3f} (non-deterministic "
-            "device?)")
+        add(last, None, f"{label}  done  NC {nc[-1]:.2f}")
     return np.stack(frames)
 
 
@@ -81,7 +87,7 @@ def render_videos(cfg: EvalConfig, out, agents: list[str], episodes=None, set_na
         raise ValueError(f"eval set {set_name!r} is not in the config (sets: {', '.join(names)})")
     si = names.index(set_name)
     evalset = json.loads((out / f"evalset-{set_name}.json").read_text())
-    files, envs = [], None
+    files, view, batch = [], None, None
     for name in agents:
         path = out / "records" / set_name / f"{name}.npz"
         if not path.exists():
@@ -93,8 +99,11 @@ def render_videos(cfg: EvalConfig, out, agents: list[str], episodes=None, set_na
                 raise ValueError(f"episode {ep} is not in set {set_name!r} (0..{len(rec['nc']) - 1})")
             mp4 = out / "videos" / f"{name}-{set_name}-ep{ep}.mp4"
             if not (reuse and mp4.exists() and mp4.stat().st_mtime >= path.stat().st_mtime):
-                envs = envs or (env_for(cfg, si, len(evalset["keys"])), env_for(cfg, si, 1))  # built once: compiles
-                frames = episode_frames(cfg, envs, evalset, rec, ep, name, log=log)
-                video.write_mp4(mp4, frames, fps=cfg.video.fps)
+                view = view or env_for(cfg, si, 1)  # built once: compiles
+                poses = film.load(path.with_suffix(".film.npz"), ep, rec["actions"], cfg.video.every)
+                if poses is None:
+                    batch = batch or env_for(cfg, si, len(evalset["keys"]))
+                    poses = replay_poses(batch, evalset, rec, ep, cfg.video.every, log=log)
+                video.write_mp4(mp4, episode_frames(cfg, view, poses, rec, ep, name), fps=cfg.video.fps)
             files.append(mp4)
     return files

@@ -144,6 +144,38 @@ def test_tiny_live_eval_end_to_end(runs, tmp_path):
     size = cfg.video.size
     assert v_random.shape[1:] == (size, size, 3) and v_tssm.shape[1:] == (size, 2 * size, 3)
     assert len(v_random) > cfg.video.fps * 1.5 + cfg.steps  # start and end stills plus frames of every action
+    # the videos came from the eval's film of episode 0, which equals a replay of the record exactly (CPU) ...
+    from planners import film, video as pvideo
+    from planners.evalset import env_for, set_keys
+
+    rec = dict(recs["tssm"])
+    filmed = film.load(out / "records" / "main" / "tssm.film.npz", 0, rec["actions"], cfg.video.every)
+    batch = env_for(cfg, 0, 3)
+    replayed = pvideo.replay_poses(batch, evalset, rec, 0, cfg.video.every)
+    assert len(filmed.steps) == cfg.steps and all(len(f) > 0 for f in filmed.steps)
+    assert jax.tree.structure(filmed) == jax.tree.structure(replayed)
+    for a, b in zip(jax.tree.leaves(filmed), jax.tree.leaves(replayed)):
+        np.testing.assert_array_equal(a, b)
+    other = rec["actions"].copy()
+    other[0, -1] += 0.1
+    assert film.load(out / "records" / "main" / "tssm.film.npz", 0, other, cfg.video.every) is None  # stale film
+    assert film.load(out / "records" / "main" / "tssm.film.npz", 1, rec["actions"], cfg.video.every) is None
+    # ... so rendering them again needs no re-simulation
+    def no_replay(*a, **k):
+        raise AssertionError("replayed although the episode was filmed")
+
+    pvideo.replay_poses, keep = no_replay, pvideo.replay_poses
+    try:
+        pvideo.render_videos(cfg, out, ["tssm"], log=logs.append)
+    finally:
+        pvideo.replay_poses = keep
+    # ... and filming did not change the run: the random agent unfilmed gives the same record
+    from planners.evaluate import run_episodes
+
+    key = jax.random.fold_in(jax.random.key(cfg.seed), 1000)
+    plain = run_episodes(batch, make_agent("random", batch, cfg.cem, cfg.steps + 1), batch.reset(set_keys(evalset)),
+                         cfg.steps, key, progress=False)
+    np.testing.assert_array_equal(plain["nc"], recs["random"]["nc"])
     # a rerun reuses the records (nothing re-simulated) and gives the same table
     logs.clear()
     again = evaluate(cfg, agents, out, progress=False, videos=False, log=logs.append)["main"]
