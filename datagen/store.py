@@ -801,13 +801,16 @@ class Dataset:
 
         Each episode's split is a function of its seed only (a hash mapped onto the cumulative fractions),
         so adding segments never moves an episode between splits. Split sizes are therefore approximate.
+        ``"all"``: every episode (a dataset generated only for evaluation).
         """
+        if name == "all":
+            return np.arange(self.num_episodes)
         if len(fractions) != len(names) or len(set(names)) != len(names):
             raise ValueError("split: fractions and names must have the same length and names must be distinct")
         if any(not (math.isfinite(f) and f >= 0) for f in fractions) or abs(sum(fractions) - 1.0) > 1e-6:
             raise ValueError(f"split: fractions must be >= 0 and sum to 1, got {list(fractions)}")
         if name not in names:
-            raise ValueError(f"split: unknown split {name!r} (splits: {', '.join(names)})")
+            raise ValueError(f"split: unknown split {name!r} (splits: {', '.join(names)}, all)")
         seeds = self.load(["seed"])["seed"]
         u = np.array([int.from_bytes(hashlib.sha256(b"clothwm-split:" + int(s).to_bytes(8, "little",
                       signed=True)).digest()[:8], "little") for s in seeds], np.float64) / 2.0**64

@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     q.add_argument("--replay", default=None, metavar="DATASET",
                    help="the dissertation's protocol: act from each recorded state of a dataset stored with "
                         "particles, execute once, measure NC")
-    q.add_argument("--split", default="eval", help="dataset split for --replay")
+    q.add_argument("--split", default="eval", help="dataset split for --replay: train | val | eval | all")
     q.add_argument("--episodes", type=int, default=None, help="--replay: at most this many episodes")
     q.add_argument("--no-video", action="store_true", help="skip the mp4s")
     q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")

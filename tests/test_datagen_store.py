@@ -244,6 +244,9 @@ def test_split_is_stable_under_growth(tmp_path):
         assert set(seeds_small[small.split(n, fr, names)]) <= set(seeds_big[big.split(n, fr, names)])
     with pytest.raises(ValueError, match="sum to 1"):
         small.split("train", (0.5, 0.2, 0.2))
+    assert small.split("all").tolist() == list(range(40))
+    with pytest.raises(ValueError, match="unknown split 'al'"):
+        small.split("al")
 
 
 def test_producer_output_is_checked(tmp_path):

@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     q.add_argument("--checkpoint", nargs="+", required=True, help="run directories (or step directories)")
     q.add_argument("--data", required=True)
     q.add_argument("--out", required=True)
-    q.add_argument("--split", default="eval")
+    q.add_argument("--split", default="eval", help="train | val | eval | all")
     q.add_argument("--episodes", type=int, default=None, help="use only the first N episodes of the split")
     q.add_argument("--names", nargs="+", default=None, help="row names (default: run directory names)")
     q.set_defaults(fn=_eval)

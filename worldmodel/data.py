@@ -227,7 +227,7 @@ def _open_split(path, split: str):
     from datagen.store import open_dataset  # the one package of ours that worldmodel may use
 
     ds = open_dataset(path)
-    idx = np.arange(ds.num_episodes) if split == "all" else np.asarray(ds.split(split))
+    idx = np.asarray(ds.split(split))
     if idx.size == 0:
         raise DataError(f"{path}: split {split!r} has no episodes")
     return ds, idx

@@ -8,12 +8,13 @@
 # Environment: STUDY (work folder, default /tmp/study), UPDATES (per model, default 3000), EPISODES (training
 # episodes, default 1024), SEGMENT (episodes per segment = simulator batch, default 256), HELDOUT (default 64),
 # DATAGEN / EVAL (configs, default the towel ones), WM (suffix of the worldmodel configs: "" = full size, "-tiny"
-# for a CPU dry run), DTYPE (model.compute_dtype, default bfloat16).
+# for a CPU dry run), DTYPE (model.compute_dtype, default bfloat16), REPLAY (episodes of a dataset written with
+# particles for the dissertation's replayed protocol beside the live one, default 32; 0 skips it).
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 S=${STUDY:-/tmp/study}; UPDATES=${UPDATES:-3000}; EPISODES=${EPISODES:-1024}; HELDOUT=${HELDOUT:-64}
 SEGMENT=${SEGMENT:-256}; DATAGEN=${DATAGEN:-configs/datagen/towel.yaml}; EVAL=${EVAL:-configs/eval/towel.yaml}
-WM=${WM:-}; DTYPE=${DTYPE:-bfloat16}; OUT=${OUT:-$S/out}
+WM=${WM:-}; DTYPE=${DTYPE:-bfloat16}; OUT=${OUT:-$S/out}; REPLAY=${REPLAY:-32}
 END=$(( $(date +%s) + ${1:-540} ))
 mkdir -p "$S" "$OUT"
 LOG=$S/study.log
@@ -61,9 +62,15 @@ trained rssm && trained tssm || { say "training unfinished; rerun to continue"; 
 [ -f "$S/offline/tables.json" ] || stage offline python3 -m worldmodel.cli eval --checkpoint "$S/rssm" "$S/tssm" \
   --names rssm tssm --data "$S/data-heldout" --out "$S/offline" --split all
 pack
-stage live python3 -m planners.cli eval --config "$EVAL" --out "$S/eval" --quiet --no-video \
+stage live python3 -m planners.cli eval --config "$EVAL" --out "$S/eval" --quiet \
   --agent random --agent random_on_mask --agent oracle --agent rssm="$S/rssm" --agent tssm="$S/tssm"
 pack
-stage video python3 -m planners.cli video --config "$EVAL" --out "$S/eval" --agent oracle --agent rssm --agent tssm
-pack
+if [ "$REPLAY" -gt 0 ] && [ ! -f "$S/eval/replay-all.json" ]; then
+  stage replaydata python3 -m datagen.cli run --config "$DATAGEN" --out "$S/data-replay" --episodes "$REPLAY" \
+    --set seed=2000 --set store_particles=true --set episodes_per_segment=$(( REPLAY < 64 ? REPLAY : 64 )) \
+    --no-progress || { pack; exit 1; }
+  stage replay python3 -m planners.cli eval --config "$EVAL" --replay "$S/data-replay" --split all --out "$S/eval" \
+    --quiet --agent random_on_mask --agent oracle --agent rssm="$S/rssm" --agent tssm="$S/tssm"
+  pack
+fi
 say "study done"
