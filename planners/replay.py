@@ -16,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from datagen.store import open_dataset
+from planners import report
 from planners.agents import MPCAgent, make_agent
 from planners.config import EvalConfig
 from planners.evaluate import agent_names
@@ -78,16 +79,25 @@ def replay_evaluate(cfg: EvalConfig, agents: list[str], dataset, out, split: str
             key = jax.random.fold_in(jax.random.key(cfg.seed), 2000 + int(g))
             nc_after[name].append(replay_agent(env, base, agent, part, key, progress, desc=f"replay/{name}"))
     before, recorded = np.concatenate(before), np.concatenate(recorded)
+    after = {name: np.concatenate(nc_after[name]) for name in names}
     rows = {"dataset actions": _row(before, recorded)}
-    for name in names:
-        rows[name] = _row(before, np.concatenate(nc_after[name]))
+    rows.update({name: _row(before, after[name]) for name in names})
+    # agents compared on the same recorded states; episodes resampled whole (its states are not independent)
+    pairs = report.paired({n: {"delta": a - before} for n, a in after.items()}, seed=cfg.seed,
+                          metrics={"delta": lambda r: r["delta"].mean(1)})
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"replay-{split}.json").write_text(json.dumps({"dataset": str(dataset), "split": split,
-                                                          "episodes": int(before.shape[0]), "rows": rows}, indent=1))
+                                                          "episodes": int(before.shape[0]), "rows": rows,
+                                                          "paired": pairs}, indent=1))
     md = ["| agent | states | NC before | NC after | mean ΔNC | improved |", "|---|---|---|---|---|---|"]
     md += [f"| {n} | {r['states']} | {r['nc_before']:.3f} | {r['nc_after']:.3f} | {r['delta']:+.3f} | "
            f"{r['improved']:.1%} |" for n, r in rows.items()]
+    if pairs:
+        md += ["", "| agent − baseline | mean ΔNC | 95 % interval (episodes resampled) | episodes higher |",
+               "|---|---|---|---|"]
+        md += [f"| {r['agent']} − {r['baseline']} | {r['delta']['diff']:+.3f} | [{r['delta']['ci95'][0]:+.3f}, "
+               f"{r['delta']['ci95'][1]:+.3f}] | {r['delta']['higher']:.0%} |" for r in pairs]
     (out / f"replay-{split}.md").write_text("\n".join(md) + "\n")
     for line in md:
         log(line)

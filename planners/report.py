@@ -53,25 +53,26 @@ def summarise(rec: dict, tiers: list[str] | None = None) -> dict:
     return out
 
 
-PAIRED_METRICS = {"nc_final": lambda nc: nc[:, -1], "nc_max": lambda nc: nc.max(1)}
+PAIRED_METRICS = {"nc_final": lambda rec: rec["nc"][:, -1], "nc_max": lambda rec: rec["nc"].max(1)}
 
 
-def paired(recs: dict[str, dict], resamples: int = 10_000, seed: int = 0) -> list[dict]:
+def paired(recs: dict[str, dict], resamples: int = 10_000, seed: int = 0, metrics=PAIRED_METRICS) -> list[dict]:
     """Every later-listed agent against every earlier one on the same initial states (episode i of both records
-    starts from the same state): the mean per-episode difference (later - earlier) of final and max-so-far NC, a
-    percentile-bootstrap 95 % interval over episodes, and the share of episodes the later agent ends higher.
+    starts from the same state): for each of ``metrics`` (name -> per-episode values of a record; default final
+    and max-so-far NC) the mean per-episode difference (later - earlier), a percentile-bootstrap 95 % interval
+    over episodes, and the share of episodes the later agent ends higher.
     Pairing removes the spread of the initial states, which unpaired standard errors would carry. Every pair uses
     the same resamples, so its interval does not depend on which other agents were evaluated."""
     names = list(recs)
     if len(names) < 2:
         return []
-    rows, n = [], len(recs[names[0]]["nc"])  # every record holds the same episodes
-    idx = np.random.default_rng(seed).integers(0, n, (resamples, n))
+    n = len(next(iter(metrics.values()))(recs[names[0]]))  # every record holds the same episodes
+    rows, idx = [], np.random.default_rng(seed).integers(0, n, (resamples, n))
     for j, a in enumerate(names):
         for b in names[:j]:
             row = {"agent": a, "baseline": b}
-            for key, value in PAIRED_METRICS.items():
-                d = value(recs[a]["nc"]) - value(recs[b]["nc"])
+            for key, value in metrics.items():
+                d = value(recs[a]) - value(recs[b])
                 lo, hi = np.percentile(d[idx].mean(1), [2.5, 97.5])
                 row[key] = {"diff": float(d.mean()), "ci95": [float(lo), float(hi)], "higher": float((d > 0).mean())}
             rows.append(row)

@@ -243,12 +243,20 @@ def test_replay_protocol(particle_dataset, runs, tmp_path):
     assert np.median(err) < 0.01 and (err < 0.03).mean() >= 0.6, err
 
     rows = replay_evaluate(eval_config(TINY, ["cem.population=32", "cem.iterations=2"]),
-                           ["random", "oracle", f"rssm={runs / 'rssm'}"], particle_dataset, tmp_path, split="train",
+                           ["random", "oracle", f"rssm={runs / 'rssm'}"], particle_dataset, tmp_path, split="all",
                            progress=False, log=lambda *_: None)
     assert set(rows) == {"dataset actions", "random", "oracle", "rssm"}
     assert all(r["states"] == data["action"].size // 4 for r in rows.values())
     assert rows["oracle"]["delta"] > rows["random"]["delta"]
-    assert json.loads((tmp_path / "replay-train.json").read_text())["rows"]["rssm"] == rows["rssm"]
+    saved = json.loads((tmp_path / "replay-all.json").read_text())
+    assert saved["rows"]["rssm"] == rows["rssm"]
+    # agents compared state by state: every later agent against every earlier one
+    pairs = {(r["agent"], r["baseline"]): r["delta"] for r in saved["paired"]}
+    assert set(pairs) == {("oracle", "random"), ("rssm", "random"), ("rssm", "oracle")}
+    gain = pairs["oracle", "random"]
+    assert np.isclose(gain["diff"], rows["oracle"]["delta"] - rows["random"]["delta"], atol=1e-6)
+    assert gain["ci95"][0] <= gain["diff"] <= gain["ci95"][1]
+    assert "| oracle − random |" in (tmp_path / "replay-all.md").read_text()
 
 
 def test_replay_needs_particles(tmp_path):
