@@ -23,9 +23,10 @@ class Poses(NamedTuple):
     end: tuple
 
 
-def _pose(state, idx) -> tuple:
-    return (np.asarray(state.x)[idx], np.asarray(state.info["gripper_tip"])[idx],
-            np.asarray(state.info["gripper_gap"])[idx])
+def poses_of(state, envs: list[int]) -> tuple:
+    """The (positions, tip, gap) of the batch ``state``'s envs ``envs``, as NumPy arrays."""
+    return (np.asarray(state.x)[envs], np.asarray(state.info["gripper_tip"])[envs],
+            np.asarray(state.info["gripper_gap"])[envs])
 
 
 class Film:
@@ -38,7 +39,7 @@ class Film:
         n = state.x.shape[0]
         self.idx = [e for e in self.episodes if 0 <= e < n]  # an out-of-range one is reported by the video step
         self.params = {k: np.asarray(v)[self.idx] for k, v in state.params.items()}
-        self.stills = [_pose(state, self.idx)]
+        self.stills = [poses_of(state, self.idx)] * 2  # the start, and the end so far
         self.frames: list[tuple] = []
         self.actions: list[np.ndarray] = []
 
@@ -48,7 +49,7 @@ class Film:
         new, r = env.step_with_frames(state, actions, every=self.every, envs=self.idx)
         self.frames.append((r["positions"], r["tip"], r["gap"]))
         self.actions.append(np.asarray(actions)[self.idx])
-        self.stills[1:] = [_pose(new, self.idx)]
+        self.stills[1] = poses_of(new, self.idx)
         return new
 
     def save(self, path: Path) -> None:

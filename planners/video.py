@@ -29,10 +29,7 @@ def _panel(img: np.ndarray, size: int, text: str) -> np.ndarray:
 def replay_poses(env, evalset: dict, rec: dict, episode: int, every: int, log=print) -> film.Poses:
     """The episode's poses by re-executing the eval batch (``env``: one env per episode) from its keys."""
     state = env.reset(set_keys(evalset))
-    one = slice(episode, episode + 1)
-    pose = lambda s: (np.asarray(s.x[one]), np.asarray(s.info["gripper_tip"][one]),
-                      np.asarray(s.info["gripper_gap"][one]))
-    start, steps = pose(state), []
+    start, steps = film.poses_of(state, [episode]), []
     for t in range(rec["actions"].shape[1]):
         state, r = env.step_with_frames(state, rec["actions"][:, t], every=every, envs=[episode])
         steps.append([(r["positions"][f], r["tip"][f], r["gap"][f]) for f in range(len(r["positions"]))])
@@ -40,7 +37,8 @@ def replay_poses(env, evalset: dict, rec: dict, episode: int, every: int, log=pr
     if abs(got - want) > 0.01:
         log(f"  note: replayed episode {episode} ends at NC {got:.3f}, recorded {want:.3f} (non-deterministic "
             "device?)")
-    return film.Poses({k: x[one] for k, x in state.params.items()}, start, steps, pose(state))
+    return film.Poses({k: np.asarray(x)[[episode]] for k, x in state.params.items()}, start, steps,
+                      film.poses_of(state, [episode]))
 
 
 def episode_frames(cfg: EvalConfig, view, poses: film.Poses, rec: dict, episode: int, label: str) -> np.ndarray:
