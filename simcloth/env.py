@@ -176,9 +176,8 @@ class ClothEnv:
         self.keypoint_index = np.array([self.mesh.keypoints[k] for k in kp_names], np.int32)
         self._frozen = wp.zeros(e, dtype=wp.int32)
         self._build_ffi()
-        self._step_jit = jax.jit(self._step)
+        self._step_jit = jax.jit(self._step_and_path)  # the jaw's path too, for step_with_frames
         self._reset_jit = jax.jit(self._reset)
-        self._plan_jit = jax.jit(self._plan)
         self._render_frame_jit = jax.jit(
             lambda params, x, boxes, size, ss: self._render(x, params, size, ss, boxes)["rgb"], static_argnums=(3, 4))
 
@@ -392,14 +391,18 @@ class ClothEnv:
 
     def step(self, state: State, actions: jax.Array) -> State:
         """One pick-and-place per env; ``actions`` (E, 4) in [-1, 1] (clipped and flagged when outside)."""
+        actions = self._shaped(actions)
+        if not isinstance(actions, jax.core.Tracer):
+            check_actions(np.asarray(actions))
+            return jax.block_until_ready(self._step_jit(state, actions)[0])
+        jax.debug.callback(check_actions, actions)
+        return self._step(state, actions)
+
+    def _shaped(self, actions):
         actions = jnp.asarray(actions, jnp.float32)
         if actions.shape != (self.num_envs, 4):
             raise ValueError(f"actions must have shape ({self.num_envs}, 4), got {actions.shape}")
-        if not isinstance(actions, jax.core.Tracer):
-            check_actions(np.asarray(actions))
-            return jax.block_until_ready(self._step_jit(state, actions))
-        jax.debug.callback(check_actions, actions)
-        return self._step(state, actions)
+        return actions
 
     def _plan(self, state, actions):
         finite = jnp.all(jnp.isfinite(actions), axis=1, keepdims=True)
@@ -435,12 +438,16 @@ class ClothEnv:
                              active=take(traj.active), num_steps=traj.num_steps - skip)
 
     def _step(self, state: State, actions):
+        return self._step_and_path(state, actions)[0]
+
+    def _step_and_path(self, state: State, actions):
+        """The new state and the jaw's path: tip (E, T, 3) and gap (E, T) per control step."""
         e = self.num_envs
         a, clipped, traj = self._plan(state, actions)
         tr = {"tip": traj.tip, "gap": traj.gap, "holding": traj.holding, "active": traj.active}
         x, v, steps, grasped = self._simulate(state.x, state.v, state.params, tr, jnp.full((e,), -1),
                                               jnp.ones((e,), jnp.int32))
-        return self._finish(state, x, v, actions, clipped, steps, grasped, traj)
+        return self._finish(state, x, v, actions, clipped, steps, grasped, traj), (traj.tip, traj.gap)
 
     def _finish(self, state, x, v, actions, clipped, steps, grasped, traj):
         m = self._metrics(x, state.params, state.flat_coverage, state.initial_coverage)
@@ -474,7 +481,7 @@ class ClothEnv:
         for the envs ``envs`` (default: all E). Not jit-able (it records from the host); envs that settled early
         keep their final pose.
         """
-        actions = jnp.asarray(actions, jnp.float32)
+        actions = self._shaped(actions)
         check_actions(np.asarray(actions))
         frames: list[tuple[int, np.ndarray]] = []
         envs = np.arange(self.num_envs) if envs is None else np.asarray(envs, int)
@@ -485,12 +492,10 @@ class ClothEnv:
 
         self._on_step = record
         try:
-            new = self.step(state, actions)
-            jax.block_until_ready(new.x)
+            new, (tip, gap) = jax.block_until_ready(self._step_jit(state, actions))
         finally:
             self._on_step = None
-        _, _, traj = self._plan_jit(state, actions)
-        tip, gap = np.asarray(traj.tip), np.asarray(traj.gap)
+        tip, gap = np.asarray(tip), np.asarray(gap)
         ks = np.minimum([k for k, _ in frames], tip.shape[1] - 1)
         return new, {
             "positions": np.stack([f for _, f in frames]),
