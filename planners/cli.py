@@ -1,4 +1,4 @@
-"""``planners`` command line: ``eval`` (live or ``--replay``) and ``video``.
+"""``planners`` command line: ``eval`` (live or ``--replay``), ``video`` and ``compare``.
 
 Errors a user can cause (bad config, unknown agent, missing checkpoint or record) print one line and exit 2.
 """
@@ -35,6 +35,15 @@ def _video(args):
     print("wrote " + ", ".join(str(f) for f in files))
 
 
+def _compare(args):
+    from planners.compare import compare, markdown, write
+
+    result = compare(args.runs, agents=args.agent or None, resamples=args.resamples, seed=args.seed)
+    files = write(result, args.out)
+    print(markdown(result))
+    print("wrote " + ", ".join(str(f) for f in files))
+
+
 def main(argv=None) -> int:
     reexec_with_huge_pages(argv)
     p = argparse.ArgumentParser(prog="planners", description="CEM-MPC agents and live closed-loop evaluation")
@@ -63,6 +72,16 @@ def main(argv=None) -> int:
     q.add_argument("--eval-set", default=None, help="eval set name (default: the config's first)")
     q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     q.set_defaults(fn=_video)
+
+    q = sub.add_parser("compare", help="paired differences between agents across several evals of the same eval "
+                                       "sets (e.g. models trained from different seeds), per run and pooled")
+    q.add_argument("runs", nargs="+", metavar="EVAL_DIR", help="output folders of `planners eval`")
+    q.add_argument("--out", required=True, help="where compare.json and compare.md go")
+    q.add_argument("--agent", action="append", default=[], help="agent name(s) to compare, in this order "
+                                                                "(default: all that every folder holds)")
+    q.add_argument("--resamples", type=int, default=10_000, help="bootstrap resamples")
+    q.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    q.set_defaults(fn=_compare)
 
     args = p.parse_args(argv)
     from clothwm.config import ConfigError

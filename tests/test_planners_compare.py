@@ -1,0 +1,88 @@
+"""``planners compare``: paired differences across eval folders of the same eval set (e.g. training seeds)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from planners import report
+from planners.cli import main
+from planners.compare import compare
+
+EPISODES, STEPS = 12, 4
+
+
+def _nc(seed, shift=0.0, steps=STEPS):
+    rng = np.random.default_rng(seed)
+    return np.clip(rng.uniform(0.3, 0.9, (EPISODES, steps + 1)) + shift, 0, 1).astype(np.float32)
+
+
+def _eval_dir(path, records: dict, fingerprint="fp0", set_name="main"):
+    """A folder laid out as `planners eval` writes it, with the given NC records."""
+    (path / "records" / set_name).mkdir(parents=True)
+    (path / f"evalset-{set_name}.json").write_text(json.dumps({"fingerprint": fingerprint}))
+    for name, nc in records.items():
+        np.savez(path / "records" / set_name / f"{name}.npz", nc=nc)
+    (path / "results.json").write_text(json.dumps({set_name: {n: {} for n in records}}))
+    return path
+
+
+def test_pooled_difference_is_the_mean_of_the_runs_and_identical_runs_reduce_to_the_episode_bootstrap(tmp_path):
+    base = _nc(0)
+    runs = [_eval_dir(tmp_path / f"r{i}", {"rssm": base, "tssm": _nc(10 + i, shift)})
+            for i, shift in enumerate([0.1, -0.05, 0.2])]
+    out = compare(runs, resamples=2000)
+    row = out["sets"]["main"]["paired"][0]
+    assert (row["agent"], row["baseline"]) == ("tssm", "rssm")
+    per_run = [float((_nc(10 + i, s)[:, -1] - base[:, -1]).mean()) for i, s in enumerate([0.1, -0.05, 0.2])]
+    np.testing.assert_allclose(row["nc_final"]["per_run"], per_run, rtol=1e-6)
+    np.testing.assert_allclose(row["nc_final"]["diff"], np.mean(per_run), rtol=1e-6)
+    assert row["nc_final"]["runs_higher"] == sum(p > 0 for p in per_run)
+    lo, hi = row["nc_final"]["ci95"]
+    assert lo < row["nc_final"]["diff"] < hi
+    np.testing.assert_allclose(out["sets"]["main"]["agents"]["tssm"]["nc_final"],
+                               [_nc(10 + i, s)[:, -1].mean() for i, s in enumerate([0.1, -0.05, 0.2])], rtol=1e-6)
+
+    # the same run twice: the run level adds nothing and the interval is report.paired's on that run
+    same = [_eval_dir(tmp_path / f"s{i}", {"rssm": base, "tssm": _nc(10, 0.1)}) for i in range(2)]
+    pooled = compare(same, resamples=2000)["sets"]["main"]["paired"][0]["nc_final"]
+    one = report.paired({"rssm": {"nc": base}, "tssm": {"nc": _nc(10, 0.1)}}, resamples=2000)[0]["nc_final"]
+    np.testing.assert_allclose(pooled["ci95"], one["ci95"], rtol=1e-6)
+
+    # runs that disagree widen the pooled interval beyond that of either run
+    split = [_eval_dir(tmp_path / f"d{i}", {"rssm": base, "tssm": np.clip(base + s, 0, 1)})
+             for i, s in enumerate([0.15, -0.15])]
+    wide = compare(split, resamples=2000)["sets"]["main"]["paired"][0]["nc_final"]
+    assert wide["ci95"][0] < -0.1 and wide["ci95"][1] > 0.1 and wide["runs_higher"] == 1
+
+
+def test_agent_selection_and_clear_errors(tmp_path):
+    a = _eval_dir(tmp_path / "a", {"random": _nc(1), "rssm": _nc(2), "tssm": _nc(3)})
+    b = _eval_dir(tmp_path / "b", {"rssm": _nc(4), "tssm": _nc(5)})
+    out = compare([a, b], resamples=100)
+    assert list(out["sets"]["main"]["agents"]) == ["rssm", "tssm"]  # only the agents both folders hold
+    rows = compare([a, b], agents=["tssm", "rssm"], resamples=100)["sets"]["main"]["paired"]
+    assert [(r["agent"], r["baseline"]) for r in rows] == [("rssm", "tssm")]
+    with pytest.raises(ValueError, match="random"):
+        compare([a, b], agents=["random", "rssm"])
+    other = _eval_dir(tmp_path / "c", {"rssm": _nc(6), "tssm": _nc(7)}, fingerprint="fp1")
+    with pytest.raises(ValueError, match="eval set 'main'.*differs"):
+        compare([a, other])
+    longer = _eval_dir(tmp_path / "e", {"rssm": _nc(6, steps=STEPS + 1), "tssm": _nc(7, steps=STEPS + 1)})
+    with pytest.raises(ValueError, match="episodes x steps"):
+        compare([a, longer])
+    with pytest.raises(FileNotFoundError, match="planners eval"):
+        compare([a, tmp_path])
+    with pytest.raises(ValueError, match="at least two"):
+        compare([a])
+
+
+def test_cli_writes_the_tables(tmp_path, capsys):
+    a = _eval_dir(tmp_path / "a", {"rssm": _nc(2), "tssm": _nc(3)})
+    b = _eval_dir(tmp_path / "b", {"rssm": _nc(4), "tssm": _nc(5)})
+    assert main(["compare", str(a), str(b), "--out", str(tmp_path / "cmp"), "--resamples", "200"]) == 0
+    md = (tmp_path / "cmp" / "compare.md").read_text()
+    assert "tssm − rssm" in md and md in capsys.readouterr().out
+    assert json.loads((tmp_path / "cmp" / "compare.json").read_text())["runs"] == [str(a), str(b)]
+    assert main(["compare", str(a), str(tmp_path), "--out", str(tmp_path / "bad")]) == 2
+    assert "planners compare: error" in capsys.readouterr().err
