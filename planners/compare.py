@@ -31,7 +31,8 @@ def _sets(run: Path) -> dict[str, str]:
 
 def _agents(run: Path, set_name: str) -> list[str]:
     """Agent names with a record in ``run`` for ``set_name``, in the order of its results.json when present."""
-    have = {p.stem for p in (run / "records" / set_name).glob("*.npz") if not p.name.endswith(".film.npz")}
+    # <agent>.npz only: not the films (<agent>.film.npz) nor a save cut short (<agent>.tmp.npz)
+    have = {p.stem for p in (run / "records" / set_name).glob("*.npz") if p.name.count(".") == 1}
     res = run / "results.json"
     order = list(json.loads(res.read_text()).get(set_name, {})) if res.exists() else []
     return [a for a in order if a in have] + sorted(have - set(order))

@@ -59,6 +59,8 @@ def test_pooled_difference_is_the_mean_of_the_runs_and_identical_runs_reduce_to_
 def test_agent_selection_and_clear_errors(tmp_path):
     a = _eval_dir(tmp_path / "a", {"random": _nc(1), "rssm": _nc(2), "tssm": _nc(3)})
     b = _eval_dir(tmp_path / "b", {"rssm": _nc(4), "tssm": _nc(5)})
+    for extra in ("random.film.npz", "random.tmp.npz"):  # a film and a save cut short are not records
+        np.savez(b / "records" / "main" / extra, nc=_nc(8))
     out = compare([a, b], resamples=100)
     assert list(out["sets"]["main"]["agents"]) == ["rssm", "tssm"]  # only the agents both folders hold
     rows = compare([a, b], agents=["tssm", "rssm"], resamples=100)["sets"]["main"]["paired"]
