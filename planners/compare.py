@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planners.report import PAIRED_METRICS
+from planners.report import PAIRED_METRICS, bootstrap_means
 
 
 def _sets(run: Path) -> dict[str, str]:
@@ -43,14 +43,6 @@ def _load(path: Path) -> dict:
         return {k: z[k] for k in z.files}
 
 
-def crossed_bootstrap(d: np.ndarray, resamples: int, rng) -> np.ndarray:
-    """Bootstrap means of ``d`` (runs, episodes), resampling runs and episodes independently."""
-    runs, eps = d.shape
-    per_run = d[:, rng.integers(0, eps, (resamples, eps))].mean(-1)  # (runs, resamples)
-    pick = rng.integers(0, runs, (resamples, runs))
-    return np.take_along_axis(per_run.T, pick, axis=1).mean(1)
-
-
 def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000, seed: int = 0) -> dict:
     """Per-run and pooled paired differences between the agents that every eval folder in ``runs`` holds."""
     runs = [Path(r) for r in runs]
@@ -65,7 +57,8 @@ def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000
                                  "compare only runs of the same eval config")
         if not all(set_name in s for s in sets):
             continue
-        common = [a for a in _agents(runs[0], set_name) if all(a in _agents(r, set_name) for r in runs[1:])]
+        held = [set(_agents(r, set_name)) for r in runs[1:]]
+        common = [a for a in _agents(runs[0], set_name) if all(a in h for h in held)]
         if agents:
             missing = [a for a in agents if a not in common]
             if missing:
@@ -83,8 +76,7 @@ def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000
                 row = {"agent": a, "baseline": b}
                 for key, value in PAIRED_METRICS.items():
                     d = np.stack([value(ra) - value(rb) for ra, rb in zip(recs[a], recs[b])])  # (runs, episodes)
-                    rng = np.random.default_rng(seed)  # every pair and metric sees the same resamples
-                    lo, hi = np.percentile(crossed_bootstrap(d, resamples, rng), [2.5, 97.5])
+                    lo, hi = np.percentile(bootstrap_means(d, resamples, seed), [2.5, 97.5])
                     row[key] = {"per_run": [float(x) for x in d.mean(1)], "diff": float(d.mean()),
                                 "ci95": [float(lo), float(hi)], "runs_higher": int((d.mean(1) > 0).sum())}
                 rows.append(row)

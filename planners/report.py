@@ -56,6 +56,17 @@ def summarise(rec: dict, tiers: list[str] | None = None) -> dict:
 PAIRED_METRICS = {"nc_final": lambda rec: rec["nc"][:, -1], "nc_max": lambda rec: rec["nc"].max(1)}
 
 
+def bootstrap_means(d: np.ndarray, resamples: int, seed: int) -> np.ndarray:
+    """Bootstrap means of ``d`` (runs, episodes), resampling episodes and runs independently (crossed: every run
+    holds the same episodes). With one run this is the plain episode bootstrap. The same ``seed`` draws the same
+    episode resamples for every call with as many episodes."""
+    rng = np.random.default_rng(seed)
+    runs, eps = d.shape
+    per_run = d[:, rng.integers(0, eps, (resamples, eps))].mean(-1)  # (runs, resamples)
+    pick = rng.integers(0, runs, (resamples, runs))
+    return np.take_along_axis(per_run.T, pick, axis=1).mean(1)
+
+
 def paired(recs: dict[str, dict], resamples: int = 10_000, seed: int = 0, metrics=PAIRED_METRICS) -> list[dict]:
     """Every later-listed agent against every earlier one on the same initial states (episode i of both records
     starts from the same state): for each of ``metrics`` (name -> per-episode values of a record; default final
@@ -66,14 +77,13 @@ def paired(recs: dict[str, dict], resamples: int = 10_000, seed: int = 0, metric
     names = list(recs)
     if len(names) < 2:
         return []
-    n = len(next(iter(metrics.values()))(recs[names[0]]))  # every record holds the same episodes
-    rows, idx = [], np.random.default_rng(seed).integers(0, n, (resamples, n))
+    rows = []
     for j, a in enumerate(names):
         for b in names[:j]:
             row = {"agent": a, "baseline": b}
             for key, value in metrics.items():
                 d = value(recs[a]) - value(recs[b])
-                lo, hi = np.percentile(d[idx].mean(1), [2.5, 97.5])
+                lo, hi = np.percentile(bootstrap_means(d[None], resamples, seed), [2.5, 97.5])
                 row[key] = {"diff": float(d.mean()), "ci95": [float(lo), float(hi)], "higher": float((d > 0).mean())}
             rows.append(row)
     return rows
