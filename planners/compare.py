@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planners.report import PAIRED_METRICS, bootstrap_means
+from planners.report import PAIRED_METRICS, bootstrap_means, load_record
 
 
 def _sets(run: Path) -> dict[str, str]:
@@ -36,11 +36,6 @@ def _agents(run: Path, set_name: str) -> list[str]:
     res = run / "results.json"
     order = list(json.loads(res.read_text()).get(set_name, {})) if res.exists() else []
     return [a for a in order if a in have] + sorted(have - set(order))
-
-
-def _load(path: Path) -> dict:
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
 
 
 def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000, seed: int = 0) -> dict:
@@ -65,7 +60,7 @@ def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000
                 raise ValueError(f"agent(s) {', '.join(missing)} lack a record for set '{set_name}' in some "
                                  f"folder; every folder holds: {', '.join(common) or 'none in common'}")
             common = list(agents)
-        recs = {a: [_load(r / "records" / set_name / f"{a}.npz") for r in runs] for a in common}
+        recs = {a: [load_record(r / "records" / set_name / f"{a}.npz") for r in runs] for a in common}
         shapes = {(a, str(r)): rec["nc"].shape for a in common for r, rec in zip(runs, recs[a])}
         if len(set(shapes.values())) > 1:
             raise ValueError(f"set '{set_name}': the records differ in episodes x steps: "

@@ -86,8 +86,7 @@ def _load_record(path: Path, producer: dict):
         return None
     if json.loads(meta.read_text()).get("producer") != producer:
         return None
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    return report.load_record(path)
 
 
 def _save_record(path: Path, rec: dict, producer: dict, evalset: dict) -> None:

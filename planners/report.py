@@ -24,6 +24,12 @@ COLUMNS = [  # (key, header, format)
 ]
 
 
+def load_record(path: Path) -> dict:
+    """An agent's record (``records/<set>/<agent>.npz``) as a dict of arrays."""
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
 def summarise(rec: dict, tiers: list[str] | None = None) -> dict:
     """Per-agent numbers from a record: means over episodes of the final and max-so-far values."""
     nc, ni, iou, ok = rec["nc"], rec["ni"], rec["iou"], rec["success"].astype(bool)

@@ -19,6 +19,7 @@ import numpy as np
 from planners import film
 from planners.config import EvalConfig
 from planners.evalset import env_for, set_keys
+from planners.report import load_record
 from simcloth import video
 
 
@@ -90,8 +91,7 @@ def render_videos(cfg: EvalConfig, out, agents: list[str], episodes=None, set_na
         path = out / "records" / set_name / f"{name}.npz"
         if not path.exists():
             raise FileNotFoundError(f"no record for agent {name!r} in set {set_name!r}: {path} (run planners eval)")
-        with np.load(path, allow_pickle=False) as z:
-            rec = {k: z[k] for k in z.files}
+        rec = load_record(path)
         for ep in (cfg.video.episodes if episodes is None else episodes):
             if not 0 <= ep < len(rec["nc"]):
                 raise ValueError(f"episode {ep} is not in set {set_name!r} (0..{len(rec['nc']) - 1})")
