@@ -6,6 +6,8 @@ names present in all of them, the paired difference in each run and pooled over 
 a crossed bootstrap: runs and episodes are resampled independently, both with replacement, because the episodes
 (initial states) are shared by every run while the runs (training seeds) vary the models. With few runs its
 run-level part is coarse (3 runs allow 10 distinct resamples), so the per-run differences are listed beside it.
+Folders that also hold ``--replay`` records of the same recorded states (``records/replay-<split>/``) are pooled
+the same way on the replayed protocol's mean NC change per episode.
 
 Writes ``compare.json`` and ``compare.md`` under ``--out``.
 """
@@ -19,27 +21,35 @@ import numpy as np
 
 from planners.report import PAIRED_METRICS, bootstrap_means, load_record
 
+REPLAY_METRICS = {"delta": lambda rec: (rec["nc_after"] - rec["nc_before"]).mean(1)}
+LABELS = {"nc_final": "NC final", "nc_max": "NC max-so-far", "delta": "replayed ΔNC"}
 
-def _sets(run: Path) -> dict[str, str]:
-    """Eval-set name -> fingerprint of one eval folder."""
+
+def _sets(run: Path) -> dict[str, str | None]:
+    """Eval-set name -> fingerprint of one eval folder, and replay-<split> -> None for its replay records (whose
+    recorded states are compared instead)."""
     sets = {p.name[len("evalset-"):-len(".json")]: json.loads(p.read_text())["fingerprint"]
             for p in sorted(run.glob("evalset-*.json"))}
+    sets.update({p.name: None for p in sorted((run / "records").glob("replay-*")) if p.is_dir()})
     if not sets:
-        raise FileNotFoundError(f"{run} holds no evalset-*.json: not the output folder of `planners eval`")
+        raise FileNotFoundError(f"{run} holds no evalset-*.json nor replay records: not the output folder of "
+                                "`planners eval`")
     return sets
 
 
 def _agents(run: Path, set_name: str) -> list[str]:
-    """Agent names with a record in ``run`` for ``set_name``, in the order of its results.json when present."""
+    """Agent names with a record in ``run`` for ``set_name``, in the order of its results (or replay) JSON."""
     # <agent>.npz only: not the films (<agent>.film.npz) nor a save cut short (<agent>.tmp.npz)
     have = {p.stem for p in (run / "records" / set_name).glob("*.npz") if p.name.count(".") == 1}
-    res = run / "results.json"
-    order = list(json.loads(res.read_text()).get(set_name, {})) if res.exists() else []
+    res = run / (f"{set_name}.json" if set_name.startswith("replay-") else "results.json")
+    table = json.loads(res.read_text()) if res.exists() else {}
+    order = list(table.get("rows", {}) if set_name.startswith("replay-") else table.get(set_name, {}))
     return [a for a in order if a in have] + sorted(have - set(order))
 
 
 def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000, seed: int = 0) -> dict:
-    """Per-run and pooled paired differences between the agents that every eval folder in ``runs`` holds."""
+    """Per-run and pooled paired differences between the agents that every eval folder in ``runs`` holds (or
+    ``agents``, which every live set must hold; a replay compares those of them it holds)."""
     runs = [Path(r) for r in runs]
     if len(runs) < 2:
         raise ValueError("compare needs at least two eval folders")
@@ -54,28 +64,39 @@ def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000
             continue
         held = [set(_agents(r, set_name)) for r in runs[1:]]
         common = [a for a in _agents(runs[0], set_name) if all(a in h for h in held)]
-        if agents:
+        replay = fingerprint is None
+        if agents and replay:  # a replay need not hold every agent of the live sets
+            common = [a for a in agents if a in common]
+        elif agents:
             missing = [a for a in agents if a not in common]
             if missing:
                 raise ValueError(f"agent(s) {', '.join(missing)} lack a record for set '{set_name}' in some "
                                  f"folder; every folder holds: {', '.join(common) or 'none in common'}")
             common = list(agents)
+        if not common:
+            continue
         recs = {a: [load_record(r / "records" / set_name / f"{a}.npz") for r in runs] for a in common}
-        shapes = {(a, str(r)): rec["nc"].shape for a in common for r, rec in zip(runs, recs[a])}
+        metrics = REPLAY_METRICS if replay else PAIRED_METRICS
+        field = "nc_before" if replay else "nc"
+        shapes = {(a, str(r)): rec[field].shape for a in common for r, rec in zip(runs, recs[a])}
         if len(set(shapes.values())) > 1:
             raise ValueError(f"set '{set_name}': the records differ in episodes x steps: "
                              + ", ".join(f"{a} in {r}: {s}" for (a, r), s in shapes.items()))
+        if replay and not all(np.array_equal(rec["nc_before"], recs[common[0]][0]["nc_before"])
+                              for a in common for rec in recs[a]):
+            raise ValueError(f"'{set_name}': the folders replayed different recorded states: compare only replays "
+                             "of the same dataset split")
         rows = []
         for j, a in enumerate(common):
             for b in common[:j]:
                 row = {"agent": a, "baseline": b}
-                for key, value in PAIRED_METRICS.items():
+                for key, value in metrics.items():
                     d = np.stack([value(ra) - value(rb) for ra, rb in zip(recs[a], recs[b])])  # (runs, episodes)
                     lo, hi = np.percentile(bootstrap_means(d, resamples, seed), [2.5, 97.5])
                     row[key] = {"per_run": [float(x) for x in d.mean(1)], "diff": float(d.mean()),
                                 "ci95": [float(lo), float(hi)], "runs_higher": int((d.mean(1) > 0).sum())}
                 rows.append(row)
-        means = {a: {key: [float(value(r).mean()) for r in recs[a]] for key, value in PAIRED_METRICS.items()}
+        means = {a: {key: [float(value(r).mean()) for r in recs[a]] for key, value in metrics.items()}
                  for a in common}
         out["sets"][set_name] = {"agents": means, "paired": rows}
     if not out["sets"]:
@@ -87,20 +108,25 @@ def markdown(result: dict) -> str:
     n = len(result["runs"])
     lines = ["Runs: " + ", ".join(f"{i + 1} = `{r}`" for i, r in enumerate(result["runs"])), ""]
     for set_name, s in result["sets"].items():
-        lines += [f"**{set_name}: mean NC per run**", "",
-                  "| agent | final, per run | final, mean ± sd | max-so-far, per run | max-so-far, mean ± sd |",
-                  "|---|---|---|---|---|"]
+        keys = list(next(iter(s["agents"].values())))
+        labels = [LABELS[k] for k in keys]
+        lines += [f"**{set_name}: mean per run**", "",
+                  "| agent | " + " | ".join(f"{x}, per run | {x}, mean ± sd" for x in labels) + " |",
+                  "|---" * (1 + 2 * len(keys)) + "|"]
         for a, m in s["agents"].items():
-            f, x = np.array(m["nc_final"]), np.array(m["nc_max"])
-            lines.append(f"| {a} | {' / '.join(f'{v:.3f}' for v in f)} | {f.mean():.3f} ± {f.std(ddof=1):.3f} | "
-                         f"{' / '.join(f'{v:.3f}' for v in x)} | {x.mean():.3f} ± {x.std(ddof=1):.3f} |")
+            cells = []
+            for key in keys:
+                f = np.array(m[key])
+                cells += [" / ".join(f"{v:.3f}" for v in f), f"{f.mean():.3f} ± {f.std(ddof=1):.3f}"]
+            lines.append(f"| {a} | " + " | ".join(cells) + " |")
         lines += ["", f"**{set_name}: paired differences over {n} runs** (crossed bootstrap over runs and "
                   "episodes, 95 %)", "",
-                  "| agent − baseline | NC final, per run | pooled | 95 % interval | runs higher | "
-                  "NC max, per run | pooled | 95 % interval | runs higher |", "|---|---|---|---|---|---|---|---|---|"]
+                  "| agent − baseline | " + " | ".join(f"{x}, per run | pooled | 95 % interval | runs higher"
+                                                      for x in labels) + " |",
+                  "|---" * (1 + 4 * len(keys)) + "|"]
         for r in s["paired"]:
             cells = []
-            for key in ("nc_final", "nc_max"):
+            for key in keys:
                 v = r[key]
                 cells += [" / ".join(f"{x:+.3f}" for x in v["per_run"]), f"{v['diff']:+.3f}",
                           f"[{v['ci95'][0]:+.3f}, {v['ci95'][1]:+.3f}]", f"{v['runs_higher']}/{n}"]

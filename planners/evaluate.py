@@ -72,15 +72,17 @@ def run_episodes(env, agent, state, steps: int, key, desc: str = "", progress: b
     return rec
 
 
-def _producer(cfg: EvalConfig, evalset: dict, agent) -> dict:
-    out = {"agent": agent.name, "evalset": evalset["fingerprint"], "steps": cfg.steps}
+def record_producer(cfg: EvalConfig, agent, **source) -> dict:
+    """What a record depends on: the agent (with its checkpoint and planner) and ``source``, what it was run on."""
+    out = {"agent": agent.name, **source, "steps": cfg.steps}
     if isinstance(agent, MPCAgent):
         out.update(checkpoint=str(Path(agent.checkpoint).absolute()), checkpoint_step=agent.step,
                    cem=to_dict(cfg.cem), compute_dtype=agent.compute_dtype)
     return out
 
 
-def _load_record(path: Path, producer: dict):
+def reusable_record(path: Path, producer: dict):
+    """The record at ``path`` if the same ``producer`` wrote it, else None."""
     meta = path.with_suffix(".json")
     if not (path.exists() and meta.exists()):
         return None
@@ -89,13 +91,13 @@ def _load_record(path: Path, producer: dict):
     return report.load_record(path)
 
 
-def _save_record(path: Path, rec: dict, producer: dict, evalset: dict) -> None:
+def save_record(path: Path, rec: dict, producer: dict, **meta) -> None:
+    """``rec`` to ``path`` (atomically) and its producer with ``meta`` beside it, as <name>.json."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **rec)
     tmp.replace(path)
-    path.with_suffix(".json").write_text(json.dumps({"producer": producer, "tier": evalset["tier"],
-                                                     "initial_nc": evalset["initial_nc"]}, indent=1))
+    path.with_suffix(".json").write_text(json.dumps({"producer": producer, **meta}, indent=1))
 
 
 def agent_names(specs) -> list[str]:
@@ -122,9 +124,9 @@ def evaluate(cfg: EvalConfig, agents: list[str], out, progress: bool = True, vid
         results[s.name], curves[s.name], recs = {}, {}, {}
         for spec, name in zip(agents, names):
             agent = make_agent(spec, env, cfg.cem, window, cfg.compute_dtype)
-            producer = _producer(cfg, evalset, agent)
+            made_by = record_producer(cfg, agent, evalset=evalset["fingerprint"])
             path = out / "records" / s.name / f"{name}.npz"
-            rec = _load_record(path, producer)
+            rec = reusable_record(path, made_by)
             if rec is None:
                 if state0 is None:
                     state0 = env.reset(set_keys(evalset))
@@ -133,7 +135,7 @@ def evaluate(cfg: EvalConfig, agents: list[str], out, progress: bool = True, vid
                 film = Film(cfg.video.episodes, cfg.video.every) if videos and si == 0 else None
                 rec = run_episodes(env, agent, state0, cfg.steps, key, desc=f"{s.name}/{name}", progress=progress,
                                    film=film)
-                _save_record(path, rec, producer, evalset)
+                save_record(path, rec, made_by, tier=evalset["tier"], initial_nc=evalset["initial_nc"])
                 if film is not None:
                     film.save(path.with_suffix(".film.npz"))
                 log(f"  {s.name}/{name}: {len(evalset['keys'])} episodes x {cfg.steps} actions in "

@@ -4,6 +4,9 @@ For every episode of a dataset split written with ``store_particles: true`` and 
 to the recorded particles (``ClothEnv.set_state``), the agent sees the recorded history o_0..o_t and a_0..a_{t-1}
 and chooses an action, the simulator executes it once, and the NC after it is measured. The episode's parameters
 (size, stiffness, colours) come back from its seed: the env is reset with the key datagen used.
+
+Each agent's NC before and after its actions go to ``records/replay-<split>/<agent>.npz`` (reused on a rerun while
+its producer is unchanged, as the live eval's records), which ``planners compare`` pools over training seeds.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from datagen.store import open_dataset
 from planners import report
 from planners.agents import MPCAgent, make_agent
 from planners.config import EvalConfig
-from planners.evaluate import agent_names
+from planners.evaluate import agent_names, record_producer, reusable_record, save_record
 from simcloth import make_env
 
 FIELDS = ["rgb", "depth", "mask", "action", "nc", "coverage", "particles", "seed", "garment"]
@@ -62,31 +65,42 @@ def replay_evaluate(cfg: EvalConfig, agents: list[str], dataset, out, split: str
     names = agent_names(agents)
     ds, data = load_replay_data(dataset, split, episodes)
     dcfg = ds.manifest["config"]
-    nc_after = {n: [] for n in names}
-    before, recorded = [], []
+    out = Path(out)
+    groups = []  # per garment: its episodes, env and the envs' base state (parameters from the episode seeds)
     for g in np.unique(data["garment"]):
         sel = np.nonzero(data["garment"] == g)[0]
         part = {k: v[sel] for k, v in data.items()}
         env = make_env(ds.garments[int(g)], num_envs=len(sel), image_size=dcfg["image_size"], **dcfg["sim"])
         keys = jax.numpy.stack([jax.random.key(int(s)) for s in part["seed"]])
-        base = env.reset(keys)
-        base = base.replace(initial_coverage=jax.numpy.asarray(part["coverage"][:, 0]))
-        before.append(part["nc"][:, :-1])
-        recorded.append(part["nc"][:, 1:])
+        base = env.reset(keys).replace(initial_coverage=jax.numpy.asarray(part["coverage"][:, 0]))
+        groups.append((int(g), part, env, base))
         log(f"replay: {len(sel)} {ds.garments[int(g)]} episodes x {part['action'].shape[1]} recorded states")
-        for spec, name in zip(agents, names):
-            agent = make_agent(spec, env, cfg.cem, part["action"].shape[1] + 1, cfg.compute_dtype)
-            key = jax.random.fold_in(jax.random.key(cfg.seed), 2000 + int(g))
-            nc_after[name].append(replay_agent(env, base, agent, part, key, progress, desc=f"replay/{name}"))
-    before, recorded = np.concatenate(before), np.concatenate(recorded)
-    after = {name: np.concatenate(nc_after[name]) for name in names}
+    before = np.concatenate([part["nc"][:, :-1] for _, part, _, _ in groups])
+    recorded = np.concatenate([part["nc"][:, 1:] for _, part, _, _ in groups])
+    source = {"replay": {"dataset": str(Path(dataset).absolute()), "split": split, "episodes": len(before)},
+              "seed": cfg.seed}
+    after = {}
+    for spec, name in zip(agents, names):
+        made = [make_agent(spec, env, cfg.cem, part["action"].shape[1] + 1, cfg.compute_dtype)
+                for _, part, env, _ in groups]
+        made_by = record_producer(cfg, made[0], **source)
+        path = out / "records" / f"replay-{split}" / f"{name}.npz"
+        rec = reusable_record(path, made_by)
+        if rec is None:
+            parts = []
+            for (g, part, env, base), agent in zip(groups, made):
+                key = jax.random.fold_in(jax.random.key(cfg.seed), 2000 + g)
+                parts.append(replay_agent(env, base, agent, part, key, progress, desc=f"replay/{name}"))
+            rec = {"nc_before": before, "nc_after": np.concatenate(parts)}
+            save_record(path, rec, made_by)
+        else:
+            log(f"  replay/{name}: reusing {path}")
+        after[name] = rec["nc_after"]
     rows = {"dataset actions": _row(before, recorded)}
     rows.update({name: _row(before, after[name]) for name in names})
     # agents compared on the same recorded states; episodes resampled whole (its states are not independent)
     pairs = report.paired({n: {"delta": a - before} for n, a in after.items()}, seed=cfg.seed,
                           metrics={"delta": lambda r: r["delta"].mean(1)})
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     (out / f"replay-{split}.json").write_text(json.dumps({"dataset": str(dataset), "split": split,
                                                           "episodes": int(before.shape[0]), "rows": rows,
                                                           "paired": pairs}, indent=1))

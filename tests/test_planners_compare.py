@@ -7,7 +7,7 @@ import pytest
 
 from planners import report
 from planners.cli import main
-from planners.compare import compare
+from planners.compare import compare, markdown
 
 EPISODES, STEPS = 12, 4
 
@@ -88,3 +88,44 @@ def test_cli_writes_the_tables(tmp_path, capsys):
     assert json.loads((tmp_path / "cmp" / "compare.json").read_text())["runs"] == [str(a), str(b)]
     assert main(["compare", str(a), str(tmp_path), "--out", str(tmp_path / "bad")]) == 2
     assert "planners compare: error" in capsys.readouterr().err
+
+
+def _replay(path, after: dict, before, split="all"):
+    """Add `planners eval --replay` records (NC before and after each agent's one action) to a folder."""
+    d = path / "records" / f"replay-{split}"
+    d.mkdir(parents=True)
+    for name, nc in after.items():
+        np.savez(d / f"{name}.npz", nc_before=before, nc_after=nc)
+    (path / f"replay-{split}.json").write_text(json.dumps({"rows": {"dataset actions": {}, **{n: {} for n in after}}}))
+    return path
+
+
+def test_replays_are_pooled_on_the_change_of_nc(tmp_path):
+    before = _nc(0)[:, :-1]
+    shifts = [0.05, -0.02, 0.1]
+    runs = [_replay(_eval_dir(tmp_path / f"r{i}", {"rssm": _nc(1), "tssm": _nc(2)}),
+                    {"random": _nc(3)[:, :-1], "rssm": before, "tssm": np.clip(before + s, 0, 1)}, before)
+            for i, s in enumerate(shifts)]
+    out = compare(runs, resamples=2000)
+    assert set(out["sets"]) == {"main", "replay-all"}
+    rep = out["sets"]["replay-all"]
+    assert list(rep["agents"]) == ["random", "rssm", "tssm"]  # the order of replay-all.json's rows
+    row = next(r for r in rep["paired"] if (r["agent"], r["baseline"]) == ("tssm", "rssm"))
+    per_run = [float((np.clip(before + s, 0, 1) - before).mean()) for s in shifts]
+    np.testing.assert_allclose(row["delta"]["per_run"], per_run, rtol=1e-5)
+    np.testing.assert_allclose(row["delta"]["diff"], np.mean(per_run), rtol=1e-5)
+    assert row["delta"]["runs_higher"] == 2 and "nc_final" not in row
+    np.testing.assert_allclose(rep["agents"]["rssm"]["delta"], [0, 0, 0], atol=1e-7)
+    md = markdown(out)
+    assert "**replay-all: paired differences over 3 runs**" in md and "replayed ΔNC, per run" in md
+    # --agent: the live sets must hold them all; a replay compares those it holds
+    sel = compare(runs, agents=["rssm", "tssm"], resamples=100)["sets"]["replay-all"]
+    assert list(sel["agents"]) == ["rssm", "tssm"]
+    # replays of other recorded states are not comparable
+    other = _replay(_eval_dir(tmp_path / "o", {"rssm": _nc(1), "tssm": _nc(2)}),
+                    {"rssm": before, "tssm": before}, np.clip(before + 0.01, 0, 1))
+    with pytest.raises(ValueError, match="different recorded states"):
+        compare([runs[0], other])
+    # a folder holding only replays is comparable too
+    only = [_replay(tmp_path / f"p{i}", {"rssm": before, "tssm": before}, before) for i in range(2)]
+    assert list(compare(only, resamples=100)["sets"]) == ["replay-all"]

@@ -226,7 +226,7 @@ class _Recorded:
         return a, {}
 
 
-def test_replay_protocol(particle_dataset, runs, tmp_path):
+def test_replay_protocol(particle_dataset, runs, tmp_path, monkeypatch):
     from planners.replay import load_replay_data, replay_agent, replay_evaluate
     from simcloth import make_env
 
@@ -242,9 +242,10 @@ def test_replay_protocol(particle_dataset, runs, tmp_path):
     err = np.abs(again - data["nc"][:, 1:])
     assert np.median(err) < 0.01 and (err < 0.03).mean() >= 0.6, err
 
-    rows = replay_evaluate(eval_config(TINY, ["cem.population=32", "cem.iterations=2"]),
-                           ["random", "oracle", f"rssm={runs / 'rssm'}"], particle_dataset, tmp_path, split="all",
-                           progress=False, log=lambda *_: None)
+    replay = lambda: replay_evaluate(eval_config(TINY, ["cem.population=32", "cem.iterations=2"]),  # noqa: E731
+                                     ["random", "oracle", f"rssm={runs / 'rssm'}"], particle_dataset, tmp_path,
+                                     split="all", progress=False, log=lambda *_: None)
+    rows = replay()
     assert set(rows) == {"dataset actions", "random", "oracle", "rssm"}
     assert all(r["states"] == data["action"].size // 4 for r in rows.values())
     assert rows["oracle"]["delta"] > rows["random"]["delta"]
@@ -257,6 +258,16 @@ def test_replay_protocol(particle_dataset, runs, tmp_path):
     assert np.isclose(gain["diff"], rows["oracle"]["delta"] - rows["random"]["delta"], atol=1e-6)
     assert gain["ci95"][0] <= gain["diff"] <= gain["ci95"][1]
     assert "| oracle − random |" in (tmp_path / "replay-all.md").read_text()
+    # every agent's record (for `planners compare`), reused by a rerun: nothing is replayed again
+    rec = np.load(tmp_path / "records" / "replay-all" / "rssm.npz")
+    assert rec["nc_after"].shape == rec["nc_before"].shape == data["action"].shape[:2]
+    np.testing.assert_allclose((rec["nc_after"] - rec["nc_before"]).mean(), rows["rssm"]["delta"], atol=1e-6)
+
+    def replayed_again(*args, **kw):
+        raise AssertionError("a finished record was replayed again")
+
+    monkeypatch.setattr("planners.replay.replay_agent", replayed_again)
+    assert replay() == rows
 
 
 def test_replay_needs_particles(tmp_path):
