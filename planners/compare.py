@@ -41,9 +41,10 @@ def _agents(run: Path, set_name: str) -> list[str]:
     """Agent names with a record in ``run`` for ``set_name``, in the order of its results (or replay) JSON."""
     # <agent>.npz only: not the films (<agent>.film.npz) nor a save cut short (<agent>.tmp.npz)
     have = {p.stem for p in (run / "records" / set_name).glob("*.npz") if p.name.count(".") == 1}
-    res = run / (f"{set_name}.json" if set_name.startswith("replay-") else "results.json")
+    replay = set_name.startswith("replay-")
+    res = run / (f"{set_name}.json" if replay else "results.json")
     table = json.loads(res.read_text()) if res.exists() else {}
-    order = list(table.get("rows", {}) if set_name.startswith("replay-") else table.get(set_name, {}))
+    order = list(table.get("rows", {}) if replay else table.get(set_name, {}))
     return [a for a in order if a in have] + sorted(have - set(order))
 
 

@@ -81,14 +81,17 @@ def replay_evaluate(cfg: EvalConfig, agents: list[str], dataset, out, split: str
               "seed": cfg.seed}
     after = {}
     for spec, name in zip(agents, names):
-        made = [make_agent(spec, env, cfg.cem, part["action"].shape[1] + 1, cfg.compute_dtype)
-                for _, part, env, _ in groups]
-        made_by = record_producer(cfg, made[0], **source)
+        def build(part, env):
+            return make_agent(spec, env, cfg.cem, part["action"].shape[1] + 1, cfg.compute_dtype)
+
+        first = build(groups[0][1], groups[0][2])  # the producer's agent; the other garments' only when run
+        made_by = record_producer(cfg, first, **source)
         path = out / "records" / f"replay-{split}" / f"{name}.npz"
         rec = reusable_record(path, made_by)
         if rec is None:
             parts = []
-            for (g, part, env, base), agent in zip(groups, made):
+            for i, (g, part, env, base) in enumerate(groups):
+                agent = first if i == 0 else build(part, env)
                 key = jax.random.fold_in(jax.random.key(cfg.seed), 2000 + g)
                 parts.append(replay_agent(env, base, agent, part, key, progress, desc=f"replay/{name}"))
             rec = {"nc_before": before, "nc_after": np.concatenate(parts)}
