@@ -5,6 +5,7 @@ episodes kept on the device and sampled inside the step, as `worldmodel train` d
 
     python benchmarks/worldmodel.py --models rssm tssm --steps 20
     python benchmarks/worldmodel.py --models tssm --imagine-only --candidates 5000 --horizon 3
+    python benchmarks/worldmodel.py --models rssm tssm --decoder-only --repeats 3   # the decoder's share
     python benchmarks/worldmodel.py --models tssm --train-only --devices 1 2 4 --weak   # batch 50 per GPU
 
 ``--devices N ...`` trains on the first N devices for each N (data parallel, as ``worldmodel train``): strong
@@ -129,6 +130,26 @@ def bench_imagine(name: str, candidates: int, horizon: int, observed: int, repea
     return out
 
 
+def bench_decoder(name: str, batch: int, seq: int, repeats: int):
+    """The image decoder alone, forward + backward of a squared loss over batch x seq frames (its share of an
+    update; on the CPU it runs in pieces, as in training)."""
+    cfg = load_config(CONFIGS / f"{name}.yaml").model
+    graphdef, params = nnx.split(build_model(cfg, 0).decoder)
+    feats = jax.random.normal(jax.random.key(0), (batch, seq, cfg.feature_dim))
+    w = jax.random.normal(jax.random.key(1), (batch, seq, cfg.image.size, cfg.image.size, cfg.image.out_channels))
+    grad = jax.jit(jax.grad(lambda p, x: jnp.sum(w * nnx.merge(graphdef, p)(x) ** 2), argnums=(0, 1)))
+    t0 = time.perf_counter()
+    _block(grad(params, feats))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        _block(grad(params, feats))
+        times.append(time.perf_counter() - t0)
+    return {"bench": "decoder", "model": name, "device": _device(), "frames": batch * seq,
+            "s_median": float(np.median(times)), "s_all": times, "compile_s": compile_s}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--models", nargs="+", default=["rssm", "tssm"])
@@ -139,6 +160,8 @@ def main(argv=None):
     p.add_argument("--set", action="append", default=[], help="config override for the training bench")
     p.add_argument("--imagine-only", action="store_true")
     p.add_argument("--train-only", action="store_true")
+    p.add_argument("--decoder-only", action="store_true",
+                   help="only the image decoder's forward + backward over --batch x --seq frames (--repeats)")
     p.add_argument("--candidates", type=int, default=5000)
     p.add_argument("--horizon", type=int, default=3)
     p.add_argument("--observed", type=int, default=10)
@@ -153,6 +176,9 @@ def main(argv=None):
                         "to the first count's (20-update moving averages; strong scaling: the same batches)")
     args = p.parse_args(argv)
     for name in args.models:
+        if args.decoder_only:
+            print(json.dumps(bench_decoder(name, args.batch, args.seq, args.repeats)), flush=True)
+            continue
         if not args.imagine_only:
             first = None
             for n in args.devices or [None]:

@@ -289,7 +289,7 @@ def test_cpu_conv_forms_equal_the_library_layers(name):
 
 @pytest.mark.parametrize("k, h, w", [(6, 5, 4), (5, 1, 1)])
 def test_cpu_transposed_conv_forms_have_the_library_gradients(k, h, w):
-    """The col2im form's hand-written gradient, and the plain matmul of a 1x1 input, equal the library layer's."""
+    """The col2im form's hand-written gradient equals the library layer's (also on a 1x1 input)."""
     from worldmodel import layers
 
     layer = nnx.ConvTranspose(8, 3, (k, k), strides=(2, 2), padding="VALID", rngs=nnx.Rngs(0))
@@ -306,6 +306,32 @@ def test_cpu_transposed_conv_forms_have_the_library_gradients(k, h, w):
     got, want = grads(cpu=True), grads(cpu=False)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         _close(a, b, tol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["tssm", "rssm"])
+def test_decoder_head_is_the_dense_layer_then_the_first_deconv(name):
+    """The decoder's composed head computes the dense layer followed by the library's first transposed conv:
+    same outputs, and the same gradients for both layers' parameters and the input features."""
+    from worldmodel import layers
+
+    cfg = load_config(CONFIGS / f"{name}.yaml").model
+    decoder = layers.ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, rngs=nnx.Rngs(0))
+    graphdef, params = nnx.split(decoder)
+    x = jax.random.normal(jax.random.key(0), (3, cfg.feature_dim))
+    w = jax.random.normal(jax.random.key(1), (3, cfg.decoder.kernels[0], cfg.decoder.kernels[0],
+                                              cfg.decoder.channels[0]))
+
+    def loss(params, x, composed):
+        d = nnx.merge(graphdef, params)
+        y = d.head(x) if composed else d.deconvs[0](d.dense(x)[:, None, None, :])
+        return jnp.sum(w * y ** 2), y
+
+    got, want = (jax.jit(jax.grad(loss, argnums=(0, 1), has_aux=True), static_argnums=2)(params, x, c)
+                 for c in (True, False))
+    _close(got[1], want[1], tol=1e-4)
+    for a, b in zip(jax.tree.leaves(got[0]), jax.tree.leaves(want[0])):
+        _close(a, b, tol=1e-4)
+    assert float(jnp.abs(got[0][1]).max()) > 0  # the features' gradient is compared, not zero on both sides
 
 
 def test_cpu_decoder_in_pieces_equals_the_whole_batch(monkeypatch):

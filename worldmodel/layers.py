@@ -170,48 +170,40 @@ def _shift_sum_bwd(shape, g):
 _shift_sum.defvjp(_shift_sum_fwd, _shift_sum_bwd)
 
 
-def _scatter_conv(x, sub):
-    """What ``_patch_conv`` computes on ``x`` padded by J - 1 on each side with the (J, J, in, out) kernel ``sub``,
-    as one matmul per input pixel followed by J x J shifted adds (col2im): no padded taps in the matmul, whose
-    gradient then needs no scatter back into overlapping patches."""
-    J, c = sub.shape[0], sub.shape[-1]
-    n, h, w, cin = x.shape
-    return _shift_sum((x @ sub.transpose(2, 0, 1, 3).reshape(cin, J * J * c)).reshape(n, h, w, J, J, c))
-
-
 def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = None):
     """``layer(x)`` (VALID, ``stride``); on the CPU backend as one stride-1 convolution whose output channels are
     the stride x stride output phases, interleaved afterwards (sub-pixel form; equal up to rounding). That
-    convolution runs as col2im (:func:`_scatter_conv`): on a 2-core AMD EPYC its forward + backward beat im2col
+    convolution runs as col2im (:func:`_subpixel`): on a 2-core AMD EPYC its forward + backward beat im2col
     on every decoder layer (TSSM decoder over 2,500 frames 14.6 -> 12.1 s, docs/benchmarks.md). The parameters
     are the layer's own, so checkpoints and counts do not change."""
     if _library_layer(cpu):
         return layer(x)
     dt = layer.dtype or x.dtype
     x, flip = x.astype(dt), layer.kernel[...].astype(dt)[::-1, ::-1]
-    k, _, cin, cout = flip.shape
-    if x.shape[1:3] == (1, 1):  # a 1x1 map (the first decoder layer): out[a] = x . flip(kernel)[a], one matmul
-        # without the phases' zero taps (k5: 36 for 25; TSSM's layer forward + backward 1.5-2.4 -> 1.0 s)
-        y = (x.reshape(-1, cin) @ flip.transpose(2, 0, 1, 3).reshape(cin, k * k * cout)).reshape(-1, k, k, cout)
-    else:
-        y = _subpixel(x, flip, stride)
-    return y + layer.bias[...].astype(dt)
+    return _subpixel(x, flip, stride) + layer.bias[...].astype(dt)
 
 
 def _subpixel(x, flip, stride: int):
-    """The bias-free transposed convolution of ``x`` with the flipped kernel ``flip``, phase by phase (col2im)."""
+    """The bias-free transposed convolution of ``x`` with the flipped kernel ``flip``, phase by phase, as col2im:
+    one matmul per input pixel gives every tap's contribution, J x J shifted adds (:func:`_shift_sum`) sum them
+    into the phases. No padded patches in the matmul, whose gradient then needs no scatter back into overlapping
+    patches."""
     k, _, cin, cout = flip.shape
-    J = -(-k // stride)  # taps per phase and axis
-    # out[s*q + r] = sum_j x[q - j] * flip(kernel)[r + s*j]: per phase r a true convolution with a sub-kernel
-    wf = jnp.pad(flip, ((0, J * stride - k), (0, J * stride - k), (0, 0), (0, 0)))
-    sub = wf.reshape(J, stride, J, stride, cin, cout)[::-1, :, ::-1]  # (j_y, r_y, j_x, r_x, in, out), reversed
-    sub = sub.transpose(0, 2, 4, 1, 3, 5).reshape(J, J, cin, stride * stride * cout)
-    h, w = x.shape[1:3]
-    y = _scatter_conv(x, sub)
-    n, qh, qw = y.shape[:3]
-    y = y.reshape(n, qh, qw, stride, stride, cout).transpose(0, 1, 3, 2, 4, 5)
-    y = y.reshape(n, qh * stride, qw * stride, cout)
-    return y[:, : (h - 1) * stride + k, : (w - 1) * stride + k]
+    n, h, w = x.shape[:3]
+    s, J = stride, -(-k // stride)  # taps per phase and axis
+    p = J * s - k  # zero taps per axis when the phases are padded to J taps each (k5, s2: 11 of 36 in 2-D)
+    # out[s*q + r] = sum_j x[q - j] * flip(kernel)[r + s*j]; z[q, j, r] = x[q] * flip(kernel)[r + s*j]
+    if p:  # the matmul over the real taps only, the zeros inserted after it (TSSM's k5 layer 4.1 -> 3.2 s)
+        z = (x @ flip.transpose(2, 0, 1, 3).reshape(cin, k * k * cout)).reshape(n, h, w, k, k, cout)
+        z = jnp.pad(z, ((0, 0),) * 3 + ((0, p), (0, p), (0, 0))).reshape(n, h, w, J, s, J, s, cout)
+        z = z[:, :, :, ::-1, :, ::-1].transpose(0, 1, 2, 3, 5, 4, 6, 7)
+    else:  # the kernel rearranged instead, so that the matmul writes z in the layout summed (no copy of z)
+        sub = flip.reshape(J, s, J, s, cin, cout)[::-1, :, ::-1].transpose(4, 0, 2, 1, 3, 5)
+        z = x @ sub.reshape(cin, J * J * s * s * cout)
+    y = _shift_sum(z.reshape(n, h, w, J, J, s * s * cout))
+    qh, qw = y.shape[1:3]
+    y = y.reshape(n, qh, qw, s, s, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, qh * s, qw * s, cout)
+    return y[:, : (h - 1) * s + k, : (w - 1) * s + k]
 
 
 class ConvDecoder(nnx.Module):
@@ -241,13 +233,28 @@ class ConvDecoder(nnx.Module):
             return x
 
         def head(x):
-            # No activation between the dense layer and the first deconv, as in both anchors.
-            return run(self.dense(x)[:, None, None, :], [0])
+            y = self.head(x)
+            return ACTS[self.act](y) if last > 0 else y
 
-        # The dense layer and the first deconv (a 1x1 input: plain matmuls) run on the whole batch, where their
-        # matmuls are efficient; the rest, whose patches are large, in pieces on the CPU.
+        # The head (one matmul) runs on the whole batch, where its matmul is efficient; the rest, whose patches
+        # are large, in pieces on the CPU.
         x = _flat_apply(head, features, 1)
         return _flat_apply(lambda x: run(x, range(1, last + 1)).astype(jnp.float32), x, 3, pieces=True)
+
+    def head(self, x):
+        """(N, features) -> (N, k, k, C): the dense layer, then the first deconv, before its activation. Both
+        anchors put no activation between the two, and that deconv's input is a 1x1 map (out[a] = e . flip(K)[a]),
+        so together they are one linear map: one matmul with the composed (features, k * k * C) kernel instead of
+        two through the embedding (per frame RSSM 3.5 M -> 0.74 M multiply-adds, TSSM 8.3 M -> 3.0 M). The
+        parameters stay the two layers' own, so checkpoints and counts do not change."""
+        d0 = self.deconvs[0]
+        k, _, e, c = d0.kernel.shape
+        dt = d0.dtype or x.dtype
+        f = d0.kernel[...][::-1, ::-1].transpose(2, 0, 1, 3).reshape(e, k * k * c)
+        w = self.dense.kernel[...] @ f
+        b = self.dense.bias[...] @ f + jnp.tile(d0.bias[...], k * k)
+        y = jnp.dot(x.astype(dt), w.astype(dt), preferred_element_type=jnp.float32) + b
+        return y.astype(dt).reshape(-1, k, k, c)
 
 
 class GRUCell(nnx.Module):
