@@ -192,7 +192,8 @@ def _subpixel(x, flip, stride: int):
     n, h, w = x.shape[:3]
     s, J = stride, -(-k // stride)  # taps per phase and axis
     p = J * s - k  # zero taps per axis when the phases are padded to J taps each (k5, s2: 11 of 36 in 2-D)
-    # out[s*q + r] = sum_j x[q - j] * flip(kernel)[r + s*j]; z[q, j, r] = x[q] * flip(kernel)[r + s*j]
+    # out[s*q + r] = sum_j x[q - j] * flip(kernel)[r + s*j]; z holds x[q] * flip(kernel)[r + s*j] for every
+    # tap j (in reverse order, as _shift_sum sums them) and phase r
     if p:  # the matmul over the real taps only, the zeros inserted after it (TSSM's k5 layer 4.1 -> 3.2 s)
         z = (x @ flip.transpose(2, 0, 1, 3).reshape(cin, k * k * cout)).reshape(n, h, w, k, k, cout)
         z = jnp.pad(z, ((0, 0),) * 3 + ((0, p), (0, p), (0, 0))).reshape(n, h, w, J, s, J, s, cout)
