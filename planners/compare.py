@@ -19,9 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from planners.report import PAIRED_METRICS, bootstrap_means, load_record
+from planners.report import PAIRED_METRICS, REPLAY_METRICS, bootstrap_means, load_record
 
-REPLAY_METRICS = {"delta": lambda rec: (rec["nc_after"] - rec["nc_before"]).mean(1)}
 LABELS = {"nc_final": "NC final", "nc_max": "NC max-so-far", "delta": "replayed ΔNC"}
 
 

@@ -102,8 +102,8 @@ def replay_evaluate(cfg: EvalConfig, agents: list[str], dataset, out, split: str
     rows = {"dataset actions": _row(before, recorded)}
     rows.update({name: _row(before, after[name]) for name in names})
     # agents compared on the same recorded states; episodes resampled whole (its states are not independent)
-    pairs = report.paired({n: {"delta": a - before} for n, a in after.items()}, seed=cfg.seed,
-                          metrics={"delta": lambda r: r["delta"].mean(1)})
+    pairs = report.paired({n: {"nc_before": before, "nc_after": a} for n, a in after.items()}, seed=cfg.seed,
+                          metrics=report.REPLAY_METRICS)
     (out / f"replay-{split}.json").write_text(json.dumps({"dataset": str(dataset), "split": split,
                                                           "episodes": int(before.shape[0]), "rows": rows,
                                                           "paired": pairs}, indent=1))

@@ -60,6 +60,8 @@ def summarise(rec: dict, tiers: list[str] | None = None) -> dict:
 
 
 PAIRED_METRICS = {"nc_final": lambda rec: rec["nc"][:, -1], "nc_max": lambda rec: rec["nc"].max(1)}
+# the replayed protocol's records (planners.replay): each episode's mean NC change over its recorded states
+REPLAY_METRICS = {"delta": lambda rec: (rec["nc_after"] - rec["nc_before"]).mean(1)}
 
 
 def bootstrap_means(d: np.ndarray, resamples: int, seed: int) -> np.ndarray:
