@@ -7,7 +7,8 @@ a crossed bootstrap: runs and episodes are resampled independently, both with re
 (initial states) are shared by every run while the runs (training seeds) vary the models. With few runs its
 run-level part is coarse (3 runs allow 10 distinct resamples), so the per-run differences are listed beside it.
 Folders that also hold ``--replay`` records of the same recorded states (``records/replay-<split>/``) are pooled
-the same way on the replayed protocol's mean NC change per episode.
+the same way on the replayed protocol's mean NC change per episode, overall and per tier of the NC the recorded
+states start from.
 
 Writes ``compare.json`` and ``compare.md`` under ``--out``.
 """
@@ -19,9 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from planners.report import PAIRED_METRICS, REPLAY_METRICS, bootstrap_means, load_record
+from planners.config import EvalConfig
+from planners.report import (PAIRED_METRICS, REPLAY_METRICS, STEP_METRICS, bootstrap_means, load_record,
+                             replay_by_tier, replay_tier_markdown)
+from simcloth.metrics import FLAT_NC
 
-LABELS = {"nc_final": "NC final", "nc_max": "NC max-so-far", "delta": "replayed ΔNC"}
+LABELS = {"nc_final": "NC final", "nc_max": "NC max-so-far", "delta": "replayed ΔNC",
+          "flat_share": "share of actions from flat cloth",
+          "delta_unflat": "ΔNC per action from cloth not flat", "delta_flat": "ΔNC per action from flat cloth",
+          "flat_lost": "share of actions from flat cloth that undo it"}
 
 
 def _sets(run: Path) -> dict[str, str | None]:
@@ -45,6 +52,13 @@ def _agents(run: Path, set_name: str) -> list[str]:
     table = json.loads(res.read_text()) if res.exists() else {}
     order = list(table.get("rows", {}) if replay else table.get(set_name, {}))
     return [a for a in order if a in have] + sorted(have - set(order))
+
+
+def _tiers(run: Path, set_name: str) -> tuple[float, ...]:
+    """The initial-NC tier boundaries a replay's table used (its JSON), else the eval config's default."""
+    res = run / f"{set_name}.json"
+    table = json.loads(res.read_text()) if res.exists() else {}
+    return tuple(table.get("tiers", EvalConfig().tiers))
 
 
 def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000, seed: int = 0) -> dict:
@@ -98,7 +112,14 @@ def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000
                 rows.append(row)
         means = {a: {key: [float(value(r).mean()) for r in recs[a]] for key, value in metrics.items()}
                  for a in common}
+        if not replay:  # the split into flattening and keeping (unpaired: see STEP_METRICS)
+            for a in common:
+                means[a].update({key: [value(r) for r in recs[a]] for key, value in STEP_METRICS.items()})
         out["sets"][set_name] = {"agents": means, "paired": rows}
+        if replay:  # the same by the NC the recorded states start from
+            deltas = {a: np.stack([r["nc_after"] - r["nc_before"] for r in recs[a]]) for a in common}
+            out["sets"][set_name]["by_tier"] = replay_by_tier(deltas, recs[common[0]][0]["nc_before"],
+                                                              _tiers(runs[0], set_name), resamples, seed)
     if not out["sets"]:
         raise ValueError("the eval folders share no eval set")
     return out
@@ -108,17 +129,14 @@ def markdown(result: dict) -> str:
     n = len(result["runs"])
     lines = ["Runs: " + ", ".join(f"{i + 1} = `{r}`" for i, r in enumerate(result["runs"])), ""]
     for set_name, s in result["sets"].items():
-        keys = list(next(iter(s["agents"].values())))
+        every = list(next(iter(s["agents"].values())))
+        keys = [k for k in every if k not in STEP_METRICS]
         labels = [LABELS[k] for k in keys]
-        lines += [f"**{set_name}: mean per run**", "",
-                  "| agent | " + " | ".join(f"{x}, per run | {x}, mean ± sd" for x in labels) + " |",
-                  "|---" * (1 + 2 * len(keys)) + "|"]
-        for a, m in s["agents"].items():
-            cells = []
-            for key in keys:
-                f = np.array(m[key])
-                cells += [" / ".join(f"{v:.3f}" for v in f), f"{f.mean():.3f} ± {f.std(ddof=1):.3f}"]
-            lines.append(f"| {a} | " + " | ".join(cells) + " |")
+        lines += _means_table(f"**{set_name}: mean per run**", s["agents"], keys)
+        if len(keys) < len(every):
+            lines += [""] + _means_table(f"**{set_name}: flattening and keeping, per run** (the agents' own "
+                                         f"actions, not paired; flat: NC > {FLAT_NC})", s["agents"],
+                                         [k for k in every if k in STEP_METRICS])
         lines += ["", f"**{set_name}: paired differences over {n} runs** (crossed bootstrap over runs and "
                   "episodes, 95 %)", "",
                   "| agent − baseline | " + " | ".join(f"{x}, per run | pooled | 95 % interval | runs higher"
@@ -132,7 +150,21 @@ def markdown(result: dict) -> str:
                           f"[{v['ci95'][0]:+.3f}, {v['ci95'][1]:+.3f}]", f"{v['runs_higher']}/{n}"]
             lines.append(f"| {r['agent']} − {r['baseline']} | " + " | ".join(cells) + " |")
         lines.append("")
+        if "by_tier" in s:
+            lines += replay_tier_markdown(s["by_tier"], f"{set_name}: ") + [""]
     return "\n".join(lines)
+
+
+def _means_table(title: str, agents: dict, keys: list[str]) -> list[str]:
+    lines = [title, "", "| agent | " + " | ".join(f"{LABELS[k]}, per run | mean ± sd" for k in keys) + " |",
+             "|---" * (1 + 2 * len(keys)) + "|"]
+    for a, m in agents.items():
+        cells = []
+        for key in keys:
+            f = np.array(m[key])
+            cells += [" / ".join(f"{v:.3f}" for v in f), f"{f.mean():.3f} ± {f.std(ddof=1):.3f}"]
+        lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def write(result: dict, out) -> list[Path]:

@@ -67,8 +67,9 @@ class EvalConfig:
 TIER_NAMES = ("hard", "medium", "easy")
 
 
-def tier_names(cfg: EvalConfig) -> list[str]:
-    n = len(cfg.tiers) + 1
+def tier_names(tiers: tuple[float, ...]) -> list[str]:
+    """Names of the initial-NC tiers that the boundaries ``tiers`` (an EvalConfig's) make."""
+    n = len(tiers) + 1
     return list(TIER_NAMES) if n == 3 else [f"tier{i}" for i in range(n)]
 
 

@@ -54,7 +54,7 @@ def build_set(cfg: EvalConfig, set_index: int, path: Path | None = None, log=pri
     state = env.reset(keys)
     nc = np.asarray(state.metrics["nc"], np.float64)
     chosen = select(nc, s.episodes, s.select)
-    names = tier_names(cfg)
+    names = tier_names(cfg.tiers)
     tiers = np.searchsorted(np.asarray(cfg.tiers), nc[chosen], side="right")
     data = np.asarray(jax.random.key_data(keys))
     out = {

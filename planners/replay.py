@@ -104,9 +104,12 @@ def replay_evaluate(cfg: EvalConfig, agents: list[str], dataset, out, split: str
     # agents compared on the same recorded states; episodes resampled whole (its states are not independent)
     pairs = report.paired({n: {"nc_before": before, "nc_after": a} for n, a in after.items()}, seed=cfg.seed,
                           metrics=report.REPLAY_METRICS)
+    deltas = {n: (a - before)[None] for n, a in {"dataset actions": recorded, **after}.items()}
+    by_tier = report.replay_by_tier(deltas, before, cfg.tiers, seed=cfg.seed, unpaired=("dataset actions",))
     (out / f"replay-{split}.json").write_text(json.dumps({"dataset": str(dataset), "split": split,
                                                           "episodes": int(before.shape[0]), "rows": rows,
-                                                          "paired": pairs}, indent=1))
+                                                          "paired": pairs, "tiers": list(cfg.tiers),
+                                                          "by_tier": by_tier}, indent=1))
     md = ["| agent | states | NC before | NC after | mean ΔNC | improved |", "|---|---|---|---|---|---|"]
     md += [f"| {n} | {r['states']} | {r['nc_before']:.3f} | {r['nc_after']:.3f} | {r['delta']:+.3f} | "
            f"{r['improved']:.1%} |" for n, r in rows.items()]
@@ -115,6 +118,7 @@ def replay_evaluate(cfg: EvalConfig, agents: list[str], dataset, out, split: str
                "|---|---|---|---|"]
         md += [f"| {r['agent']} − {r['baseline']} | {r['delta']['diff']:+.3f} | [{r['delta']['ci95'][0]:+.3f}, "
                f"{r['delta']['ci95'][1]:+.3f}] | {r['delta']['higher']:.0%} |" for r in pairs]
+    md += [""] + report.replay_tier_markdown(by_tier)
     (out / f"replay-{split}.md").write_text("\n".join(md) + "\n")
     for line in md:
         log(line)

@@ -8,6 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from planners.config import tier_names
+from simcloth.metrics import FLAT_NC
+
 COLUMNS = [  # (key, header, format)
     ("episodes", "episodes", "{:d}"),
     ("nc_final", "NC final", "{:.3f}"),
@@ -62,6 +65,89 @@ def summarise(rec: dict, tiers: list[str] | None = None) -> dict:
 PAIRED_METRICS = {"nc_final": lambda rec: rec["nc"][:, -1], "nc_max": lambda rec: rec["nc"].max(1)}
 # the replayed protocol's records (planners.replay): each episode's mean NC change over its recorded states
 REPLAY_METRICS = {"delta": lambda rec: (rec["nc_after"] - rec["nc_before"]).mean(1)}
+
+
+def _from_flat(rec: dict, of_flat: bool, value) -> float:
+    """Mean of ``value(before, after)`` over the actions of a live record taken from a flat state (NC above
+    FLAT_NC) or from the others; NaN when there is none."""
+    before, after = rec["nc"][:, :-1], rec["nc"][:, 1:]
+    sel = (before > FLAT_NC) == of_flat
+    return float(value(before, after)[sel].mean()) if sel.any() else float("nan")
+
+
+# Per-run numbers of a live record that are not paired: each agent's actions start from the states its own earlier
+# actions led to. They split an agent into flattening (from cloth not yet flat) and keeping (from flat cloth).
+STEP_METRICS = {
+    "flat_share": lambda rec: float((rec["nc"][:, :-1] > FLAT_NC).mean()),
+    "delta_unflat": lambda rec: _from_flat(rec, False, lambda b, a: a - b),
+    "delta_flat": lambda rec: _from_flat(rec, True, lambda b, a: a - b),
+    "flat_lost": lambda rec: _from_flat(rec, True, lambda b, a: a < FLAT_NC),
+}
+
+
+def state_tiers(nc_before: np.ndarray, tiers: tuple[float, ...]) -> dict[str, np.ndarray]:
+    """Recorded states (E, T) grouped by the NC they start from: the eval config's initial-NC tiers (``tiers``:
+    hard < tiers[0] <= medium < ...), and "flat" above the reward's FLAT_NC, where an action can at best keep what
+    is there. Tier name -> (E, T) bool mask; empty tiers are left out."""
+    names = tier_names(tuple(tiers)) + ["flat"]
+    idx = np.where(nc_before > FLAT_NC, len(tiers) + 1, np.searchsorted(np.asarray(tiers), nc_before, side="right"))
+    return {n: idx == i for i, n in enumerate(names) if (idx == i).any()}
+
+
+def tier_difference(d: np.ndarray, sel: np.ndarray, resamples: int = 10_000, seed: int = 0) -> dict:
+    """Mean of a per-state difference ``d`` (runs, E, T) over the states ``sel`` (E, T) that every run shares:
+    per run, pooled, and a 95 % interval from the crossed bootstrap of :func:`bootstrap_means` applied to each
+    episode's sum over its selected states and to their count (the same resamples for both: a ratio estimate, so
+    episodes weigh by how many of their states fall in the tier)."""
+    sums = (d * sel).sum(-1)
+    counts = np.broadcast_to(sel.sum(-1), sums.shape).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a resample may hold none of the tier's states
+        boot = bootstrap_means(sums, resamples, seed) / bootstrap_means(counts, resamples, seed)
+    lo, hi = np.nanpercentile(boot, [2.5, 97.5])
+    per_run = sums.sum(1) / sel.sum()
+    return {"per_run": [float(x) for x in per_run], "diff": float(per_run.mean()), "ci95": [float(lo), float(hi)],
+            "runs_higher": int((per_run > 0).sum())}
+
+
+def replay_by_tier(deltas: dict[str, np.ndarray], nc_before: np.ndarray, tiers: tuple[float, ...],
+                   resamples: int = 10_000, seed: int = 0, unpaired: tuple[str, ...] = ()) -> dict:
+    """The replayed protocol per tier of the recorded states (:func:`state_tiers`): each agent's mean NC change
+    over the tier's states, and every later-listed agent against every earlier one (:func:`tier_difference`)
+    but those in ``unpaired``. ``deltas``: agent -> NC change (runs, E, T) from the same ``nc_before`` (E, T)."""
+    names = [a for a in deltas if a not in unpaired]
+    out = {}
+    for tier, sel in state_tiers(nc_before, tiers).items():
+        pairs = [{"agent": a, "baseline": b, **tier_difference(deltas[a] - deltas[b], sel, resamples, seed)}
+                 for j, a in enumerate(names) for b in names[:j]]
+        out[tier] = {"states": int(sel.sum()), "nc_before": float(nc_before[sel].mean()),
+                     "delta": {a: float(d[:, sel].mean()) for a, d in deltas.items()}, "paired": pairs}
+    return out
+
+
+def replay_tier_markdown(by_tier: dict, title: str = "") -> list[str]:
+    """Two tables of :func:`replay_by_tier`'s result: mean NC change per agent, and the paired differences."""
+    if not by_tier:
+        return []
+    tiers = list(by_tier)
+    agents = list(by_tier[tiers[0]]["delta"])
+    head = " | ".join(f"{t}: {by_tier[t]['states']} states, mean NC {by_tier[t]['nc_before']:.2f}" for t in tiers)
+    lines = [f"**{title}mean ΔNC by the NC the state starts from**", "", f"| agent | {head} |",
+             "|---" * (1 + len(tiers)) + "|"]
+    lines += [f"| {a} | " + " | ".join(f"{by_tier[t]['delta'][a]:+.3f}" for t in tiers) + " |" for a in agents]
+    pairs = by_tier[tiers[0]]["paired"]
+    if pairs:
+        runs = len(pairs[0]["per_run"])
+        higher = f", runs higher of {runs}" if runs > 1 else ""
+        lines += ["", f"**{title}paired differences by tier** (pooled mean ΔNC, 95 % interval{higher})", "",
+                  "| agent − baseline | " + " | ".join(tiers) + " |", "|---" * (1 + len(tiers)) + "|"]
+        for i, p in enumerate(pairs):
+            cells = []
+            for t in tiers:
+                r = by_tier[t]["paired"][i]
+                cell = f"{r['diff']:+.3f} [{r['ci95'][0]:+.3f}, {r['ci95'][1]:+.3f}]"
+                cells.append(cell + (f" {r['runs_higher']}/{runs}" if runs > 1 else ""))
+            lines.append(f"| {p['agent']} − {p['baseline']} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def bootstrap_means(d: np.ndarray, resamples: int, seed: int) -> np.ndarray:

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+FLAT_NC = 0.98  # NC above which the reward counts the cloth as flat (+0.5), and leaving it costs -0.5
+
 
 def fit_flat(flat_xy: jnp.ndarray, xy: jnp.ndarray, scale: jnp.ndarray) -> jnp.ndarray:
     """The flat cloth (N, 2), scaled per env, at the planar pose that best fits ``xy`` (E, N, 2) -> (E, N, 2).
@@ -72,8 +74,8 @@ def reward(prev_nc: jnp.ndarray, nc: jnp.ndarray, action: jnp.ndarray) -> jnp.nd
     r = nc - prev_nc
     r = jnp.where((r < 1e-4) & (nc < 1.0), -0.5, r)
     r = jnp.where(jnp.max(jnp.abs(action), axis=-1) > 0.7, -0.5, r)
-    r = jnp.where((prev_nc > 0.98) & (nc < 0.98), -0.5, r)
-    r = jnp.where(nc > 0.98, 0.5, r)
+    r = jnp.where((prev_nc > FLAT_NC) & (nc < FLAT_NC), -0.5, r)
+    r = jnp.where(nc > FLAT_NC, 0.5, r)
     return r.astype(jnp.float32)
 
 

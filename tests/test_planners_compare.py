@@ -90,6 +90,39 @@ def test_cli_writes_the_tables(tmp_path, capsys):
     assert "planners compare: error" in capsys.readouterr().err
 
 
+def test_states_are_tiered_by_their_nc_and_tier_differences_are_state_means():
+    nc = np.array([[0.2, 0.5, 0.7, 0.99], [0.98, 0.985, 0.45, 1.0]])
+    tiers = report.state_tiers(nc, (0.45, 0.65))
+    assert list(tiers) == ["hard", "medium", "easy", "flat"]  # flat: above the reward's FLAT_NC (0.98)
+    assert [np.argwhere(m).tolist() for m in tiers.values()] == [[[0, 0]], [[0, 1], [1, 2]], [[0, 2], [1, 0]],
+                                                                [[0, 3], [1, 1], [1, 3]]]
+    assert list(report.state_tiers(np.full((2, 3), 0.5), (0.45, 0.65))) == ["medium"]  # empty tiers left out
+    rng = np.random.default_rng(0)
+    d = rng.normal(0.1, 0.05, (3, 20, 6))  # (runs, episodes, states)
+    sel = rng.random((20, 6)) < 0.3
+    r = report.tier_difference(d, sel, resamples=4000)
+    np.testing.assert_allclose(r["per_run"], [x[sel].mean() for x in d])
+    assert np.isclose(r["diff"], d[:, sel].mean()) and r["runs_higher"] == 3
+    assert r["ci95"][0] < r["diff"] < r["ci95"][1] < 0.2
+    # one run of equal differences: every resample's ratio is that difference
+    flat = report.tier_difference(np.full((1, 20, 6), 0.1), sel)
+    np.testing.assert_allclose(flat["ci95"], [0.1, 0.1])
+
+
+def test_live_actions_split_into_flattening_and_keeping(tmp_path):
+    nc = np.array([[0.5, 0.99, 0.99, 0.7, 1.0], [0.6, 0.8, 0.985, 0.95, 0.95]], np.float32)
+    m = {k: f({"nc": nc}) for k, f in report.STEP_METRICS.items()}
+    # from flat (NC > 0.98): 0.99 -> 0.99, 0.99 -> 0.7, 0.985 -> 0.95; from the others: the remaining five
+    np.testing.assert_allclose(m["delta_flat"], (0.0 - 0.29 - 0.035) / 3, atol=1e-6)
+    np.testing.assert_allclose([m["flat_lost"], m["flat_share"]], [2 / 3, 3 / 8])
+    np.testing.assert_allclose(m["delta_unflat"], (0.49 + 0.3 + 0.2 + 0.185 + 0.0) / 5, atol=1e-6)
+    assert np.isnan(report.STEP_METRICS["flat_lost"]({"nc": np.full((2, 3), 0.5)}))  # never flat
+    runs = [_eval_dir(tmp_path / f"r{i}", {"rssm": nc, "tssm": np.roll(nc, i, axis=0)}) for i in range(2)]
+    out = compare(runs, resamples=100)["sets"]["main"]
+    assert out["agents"]["rssm"]["flat_lost"] == [m["flat_lost"]] * 2 and "flat_lost" not in out["paired"][0]
+    assert "**main: flattening and keeping, per run**" in markdown(compare(runs, resamples=100))
+
+
 def _replay(path, after: dict, before, split="all"):
     """Add `planners eval --replay` records (NC before and after each agent's one action) to a folder."""
     d = path / "records" / f"replay-{split}"
@@ -114,7 +147,7 @@ def test_replays_are_pooled_on_the_change_of_nc(tmp_path):
     per_run = [float((np.clip(before + s, 0, 1) - before).mean()) for s in shifts]
     np.testing.assert_allclose(row["delta"]["per_run"], per_run, rtol=1e-5)
     np.testing.assert_allclose(row["delta"]["diff"], np.mean(per_run), rtol=1e-5)
-    assert row["delta"]["runs_higher"] == 2 and "nc_final" not in row
+    assert row["delta"]["runs_higher"] == 2 and "nc_final" not in row and "flat_lost" not in rep["agents"]["rssm"]
     np.testing.assert_allclose(rep["agents"]["rssm"]["delta"], [0, 0, 0], atol=1e-7)
     md = markdown(out)
     assert "**replay-all: paired differences over 3 runs**" in md and "replayed ΔNC, per run" in md
@@ -126,6 +159,14 @@ def test_replays_are_pooled_on_the_change_of_nc(tmp_path):
                     {"rssm": before, "tssm": before}, np.clip(before + 0.01, 0, 1))
     with pytest.raises(ValueError, match="different recorded states"):
         compare([runs[0], other])
+    # per tier of the NC before (the eval config's default tiers: the helper's JSON names none)
+    tiers = rep["by_tier"]
+    sel = (before >= 0.45) & (before < 0.65)
+    assert tiers["medium"]["states"] == sel.sum() and "flat" not in tiers  # _nc never exceeds 0.9
+    gain = next(p for p in tiers["medium"]["paired"] if (p["agent"], p["baseline"]) == ("tssm", "rssm"))
+    per_run = [float((np.clip(before + s, 0, 1) - before)[sel].mean()) for s in shifts]
+    np.testing.assert_allclose(gain["per_run"], per_run, rtol=1e-5)
+    assert gain["runs_higher"] == 2 and "**replay-all: paired differences by tier**" in md
     # a folder holding only replays is comparable too
     only = [_replay(tmp_path / f"p{i}", {"rssm": before, "tssm": before}, before) for i in range(2)]
     assert list(compare(only, resamples=100)["sets"]) == ["replay-all"]

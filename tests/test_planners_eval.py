@@ -258,6 +258,13 @@ def test_replay_protocol(particle_dataset, runs, tmp_path, monkeypatch):
     assert np.isclose(gain["diff"], rows["oracle"]["delta"] - rows["random"]["delta"], atol=1e-6)
     assert gain["ci95"][0] <= gain["diff"] <= gain["ci95"][1]
     assert "| oracle − random |" in (tmp_path / "replay-all.md").read_text()
+    # the same per tier of the NC the recorded states start from: the tiers partition the states
+    by_tier = saved["by_tier"]
+    assert sum(t["states"] for t in by_tier.values()) == rows["oracle"]["states"]
+    assert np.isclose(sum(t["states"] * t["delta"]["oracle"] for t in by_tier.values()) / rows["oracle"]["states"],
+                      rows["oracle"]["delta"], atol=1e-6)
+    assert [(p["agent"], p["baseline"]) for p in next(iter(by_tier.values()))["paired"]] == list(pairs)
+    assert "paired differences by tier" in (tmp_path / "replay-all.md").read_text()
     # every agent's record (for `planners compare`), reused by a rerun: nothing is replayed again
     rec = np.load(tmp_path / "records" / "replay-all" / "rssm.npz")
     assert rec["nc_after"].shape == rec["nc_before"].shape == data["action"].shape[:2]
