@@ -112,14 +112,14 @@ def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000
                 rows.append(row)
         means = {a: {key: [float(value(r).mean()) for r in recs[a]] for key, value in metrics.items()}
                  for a in common}
-        if not replay:  # the split into flattening and keeping (unpaired: see STEP_METRICS)
-            for a in common:
-                means[a].update({key: [value(r) for r in recs[a]] for key, value in STEP_METRICS.items()})
-        out["sets"][set_name] = {"agents": means, "paired": rows}
+        out["sets"][set_name] = entry = {"agents": means, "paired": rows}
         if replay:  # the same by the NC the recorded states start from
             deltas = {a: np.stack([r["nc_after"] - r["nc_before"] for r in recs[a]]) for a in common}
-            out["sets"][set_name]["by_tier"] = replay_by_tier(deltas, recs[common[0]][0]["nc_before"],
-                                                              _tiers(runs[0], set_name), resamples, seed)
+            entry["by_tier"] = replay_by_tier(deltas, recs[common[0]][0]["nc_before"], _tiers(runs[0], set_name),
+                                              resamples, seed)
+        else:  # the split into flattening and keeping (unpaired: see STEP_METRICS)
+            for a in common:
+                means[a].update({key: [value(r) for r in recs[a]] for key, value in STEP_METRICS.items()})
     if not out["sets"]:
         raise ValueError("the eval folders share no eval set")
     return out

@@ -89,7 +89,7 @@ def state_tiers(nc_before: np.ndarray, tiers: tuple[float, ...]) -> dict[str, np
     """Recorded states (E, T) grouped by the NC they start from: the eval config's initial-NC tiers (``tiers``:
     hard < tiers[0] <= medium < ...), and "flat" above the reward's FLAT_NC, where an action can at best keep what
     is there. Tier name -> (E, T) bool mask; empty tiers are left out."""
-    names = tier_names(tuple(tiers)) + ["flat"]
+    names = tier_names(tiers) + ["flat"]
     idx = np.where(nc_before > FLAT_NC, len(tiers) + 1, np.searchsorted(np.asarray(tiers), nc_before, side="right"))
     return {n: idx == i for i, n in enumerate(names) if (idx == i).any()}
 
