@@ -21,14 +21,17 @@ from pathlib import Path
 import numpy as np
 
 from planners.config import EvalConfig
-from planners.report import (PAIRED_METRICS, REPLAY_METRICS, STEP_METRICS, bootstrap_means, load_record,
-                             replay_by_tier, replay_tier_markdown)
+from planners.report import (PAIRED_METRICS, PLAN_METRICS, REPLAY_METRICS, STEP_METRICS, bootstrap_means,
+                             load_record, replay_by_tier, replay_tier_markdown)
 from simcloth.metrics import FLAT_NC
 
 LABELS = {"nc_final": "NC final", "nc_max": "NC max-so-far", "delta": "replayed ΔNC",
           "flat_share": "share of actions from flat cloth",
           "delta_unflat": "ΔNC per action from cloth not flat", "delta_flat": "ΔNC per action from flat cloth",
-          "flat_lost": "share of actions from flat cloth that undo it"}
+          "flat_lost": "share of actions from flat cloth that undo it",
+          "predicted_unflat": "predicted reward from cloth not flat",
+          "realised_unflat": "realised reward from cloth not flat",
+          "predicted_flat": "predicted reward from flat cloth", "realised_flat": "realised reward from flat cloth"}
 
 
 def _sets(run: Path) -> dict[str, str | None]:
@@ -120,6 +123,8 @@ def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000
         else:  # the split into flattening and keeping (unpaired: see STEP_METRICS)
             for a in common:
                 means[a].update({key: [value(r) for r in recs[a]] for key, value in STEP_METRICS.items()})
+            entry["planned"] = {a: {key: [value(r) for r in recs[a]] for key, value in PLAN_METRICS.items()}
+                                for a in common if all("predicted_reward" in r for r in recs[a])}
     if not out["sets"]:
         raise ValueError("the eval folders share no eval set")
     return out
@@ -137,6 +142,9 @@ def markdown(result: dict) -> str:
             lines += [""] + _means_table(f"**{set_name}: flattening and keeping, per run** (the agents' own "
                                          f"actions, not paired; flat: NC > {FLAT_NC})", s["agents"],
                                          [k for k in every if k in STEP_METRICS])
+        if s.get("planned"):
+            lines += [""] + _means_table(f"**{set_name}: the world model's reward for the actions it chose, and the "
+                                         "simulator's, per run**", s["planned"], list(PLAN_METRICS))
         lines += ["", f"**{set_name}: paired differences over {n} runs** (crossed bootstrap over runs and "
                   "episodes, 95 %)", "",
                   "| agent − baseline | " + " | ".join(f"{x}, per run | pooled | 95 % interval | runs higher"

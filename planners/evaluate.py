@@ -3,7 +3,8 @@
 Writes, under the output directory::
 
     evalset-<set>.json              the initial states (key data, initial NC, tier)
-    records/<set>/<agent>.npz       per-episode actions, metrics at every observation, planning times (+ imagined)
+    records/<set>/<agent>.npz       per-episode actions, metrics at every observation, planning times (MPC: +
+                                    the imagined next observation and predicted reward of every action)
     records/<set>/<agent>.json      what produced the record (agent spec, checkpoint step, config fingerprint)
     records/<set>/<agent>.film.npz  the video episodes' cloth and jaw poses during the run (first set only)
     results.json / .csv / .md       per agent and set: final and max-so-far NC, NI, IoU, success, ms/action
@@ -46,7 +47,7 @@ def run_episodes(env, agent, state, steps: int, key, desc: str = "", progress: b
     obs = observation(state)
     agent.reset(obs)
     hist = {m: [np.asarray(state.metrics[m])] for m in METRICS}
-    actions, plan_s, imagined = [], [], []
+    actions, plan_s, imagined, predicted = [], [], [], []
     if film is not None:
         film.start(state)
     for t in tqdm(range(steps), desc=desc, unit="step", disable=not progress, leave=False):
@@ -62,6 +63,8 @@ def run_episodes(env, agent, state, steps: int, key, desc: str = "", progress: b
         actions.append(a)
         if "imagined" in info:
             imagined.append(info["imagined"])
+        if "predicted_reward" in info:
+            predicted.append(np.asarray(info["predicted_reward"], np.float32))
         for m in METRICS:
             hist[m].append(np.asarray(state.metrics[m]))
     rec = {m: np.stack(v, 1) for m, v in hist.items()}
@@ -69,6 +72,8 @@ def run_episodes(env, agent, state, steps: int, key, desc: str = "", progress: b
     rec["plan_ms"] = np.asarray(plan_s) * 1e3 / env.num_envs  # per action: batch time shared by its envs
     if imagined:
         rec["imagined"] = np.stack(imagined, 1)
+    if predicted:  # (E, T): the model's reward for each chosen action, beside the realised rec["reward"][:, 1:]
+        rec["predicted_reward"] = np.stack(predicted, 1)
     return rec
 
 

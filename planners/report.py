@@ -56,6 +56,7 @@ def summarise(rec: dict, tiers: list[str] | None = None) -> dict:
         "steps_to_success": float(np.median(first[hit])) if hit.any() else None,  # None: never succeeded
         "plan_ms": float(np.median(rec["plan_ms"])),
     }
+    out.update({k: None if np.isnan(v) else v for k, v in step_metrics(rec).items()})  # None: no such action
     if tiers is not None:
         t = np.asarray(tiers)
         out["nc_final_by_tier"] = {k: float(nc[t == k, -1].mean()) for k in dict.fromkeys(tiers)}
@@ -67,22 +68,40 @@ PAIRED_METRICS = {"nc_final": lambda rec: rec["nc"][:, -1], "nc_max": lambda rec
 REPLAY_METRICS = {"delta": lambda rec: (rec["nc_after"] - rec["nc_before"]).mean(1)}
 
 
-def _from_flat(rec: dict, of_flat: bool, value) -> float:
-    """Mean of ``value(before, after)`` over the actions of a live record taken from a flat state (NC above
-    FLAT_NC) or from the others; NaN when there is none."""
-    before, after = rec["nc"][:, :-1], rec["nc"][:, 1:]
-    sel = (before > FLAT_NC) == of_flat
-    return float(value(before, after)[sel].mean()) if sel.any() else float("nan")
+def _from_flat(rec: dict, of_flat: bool, values: np.ndarray) -> float:
+    """Mean of the per-action ``values`` (E, T) of a live record over its actions taken from a flat state (NC
+    above FLAT_NC) or from the others; NaN when there is none."""
+    sel = (rec["nc"][:, :-1] > FLAT_NC) == of_flat
+    return float(values[sel].mean()) if sel.any() else float("nan")
+
+
+def _nc_change(rec: dict) -> np.ndarray:
+    return rec["nc"][:, 1:] - rec["nc"][:, :-1]
 
 
 # Per-run numbers of a live record that are not paired: each agent's actions start from the states its own earlier
 # actions led to. They split an agent into flattening (from cloth not yet flat) and keeping (from flat cloth).
 STEP_METRICS = {
     "flat_share": lambda rec: float((rec["nc"][:, :-1] > FLAT_NC).mean()),
-    "delta_unflat": lambda rec: _from_flat(rec, False, lambda b, a: a - b),
-    "delta_flat": lambda rec: _from_flat(rec, True, lambda b, a: a - b),
-    "flat_lost": lambda rec: _from_flat(rec, True, lambda b, a: a < FLAT_NC),
+    "delta_unflat": lambda rec: _from_flat(rec, False, _nc_change(rec)),
+    "delta_flat": lambda rec: _from_flat(rec, True, _nc_change(rec)),
+    "flat_lost": lambda rec: _from_flat(rec, True, rec["nc"][:, 1:] < FLAT_NC),
 }
+# An MPC agent's record also holds the reward its world model predicted for each action it chose (the first step
+# of the plan). Beside the reward the simulator then gave, it separates a model that misjudges what its chosen
+# actions do (predicted above realised: the planner exploits the model's errors) from one that foresees them.
+PLAN_METRICS = {
+    "predicted_unflat": lambda rec: _from_flat(rec, False, rec["predicted_reward"]),
+    "realised_unflat": lambda rec: _from_flat(rec, False, rec["reward"][:, 1:]),
+    "predicted_flat": lambda rec: _from_flat(rec, True, rec["predicted_reward"]),
+    "realised_flat": lambda rec: _from_flat(rec, True, rec["reward"][:, 1:]),
+}
+
+
+def step_metrics(rec: dict) -> dict[str, float]:
+    """STEP_METRICS of a live record, and PLAN_METRICS when it holds predicted rewards."""
+    have = {**STEP_METRICS, **(PLAN_METRICS if "predicted_reward" in rec else {})}
+    return {k: value(rec) for k, value in have.items()}
 
 
 def state_tiers(nc_before: np.ndarray, tiers: tuple[float, ...]) -> dict[str, np.ndarray]:

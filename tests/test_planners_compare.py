@@ -121,6 +121,30 @@ def test_live_actions_split_into_flattening_and_keeping(tmp_path):
     out = compare(runs, resamples=100)["sets"]["main"]
     assert out["agents"]["rssm"]["flat_lost"] == [m["flat_lost"]] * 2 and "flat_lost" not in out["paired"][0]
     assert "**main: flattening and keeping, per run**" in markdown(compare(runs, resamples=100))
+    assert out["planned"] == {}  # no predicted rewards in these records
+
+
+def test_predicted_rewards_are_set_beside_the_realised_ones(tmp_path):
+    nc = np.array([[0.5, 0.99, 0.7], [0.99, 0.99, 0.6]], np.float32)
+    pred = np.array([[0.4, 0.5], [0.3, 0.1]], np.float32)  # the model's reward for each chosen action
+    reward = np.array([[0.0, 0.5, -0.5], [0.0, 0.5, -0.5]], np.float32)  # realised, one observation later
+    m = {k: f({"nc": nc, "predicted_reward": pred, "reward": reward}) for k, f in report.PLAN_METRICS.items()}
+    # from cloth not flat: only episode 0's first action; from flat: the other three
+    np.testing.assert_allclose([m["predicted_unflat"], m["realised_unflat"]], [0.4, 0.5])
+    np.testing.assert_allclose([m["predicted_flat"], m["realised_flat"]], [0.3, -1 / 6], atol=1e-6)
+    runs = []
+    for i in range(2):
+        runs.append(_eval_dir(tmp_path / f"r{i}", {"random": nc, "rssm": nc}))
+        np.savez(tmp_path / f"r{i}" / "records" / "main" / "rssm.npz", nc=nc, predicted_reward=pred + i,
+                 reward=reward)
+    planned = compare(runs, resamples=100)["sets"]["main"]["planned"]
+    assert list(planned) == ["rssm"] and planned["rssm"]["predicted_unflat"] == pytest.approx([0.4, 1.4])
+    assert "world model's reward for the actions it chose" in markdown(compare(runs, resamples=100))
+    row = report.summarise({"nc": nc, "ni": nc, "iou": nc, "success": nc > 0.98, "plan_ms": np.ones(2),
+                            "predicted_reward": pred, "reward": reward})
+    assert row["realised_flat"] == pytest.approx(-1 / 6)
+    z = np.zeros_like(nc)
+    assert report.summarise({"nc": z, "ni": z, "iou": z, "success": z, "plan_ms": np.ones(2)})["delta_flat"] is None
 
 
 def _replay(path, after: dict, before, split="all"):

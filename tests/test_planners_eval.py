@@ -129,6 +129,8 @@ def test_tiny_live_eval_end_to_end(runs, tmp_path):
         np.testing.assert_array_equal(recs[n]["nc"][:, 0], recs["random"]["nc"][:, 0])
         assert recs[n]["actions"].shape == (3, cfg.steps, 4) and recs[n]["nc"].shape == (3, cfg.steps + 1)
     assert recs["tssm"]["imagined"].shape == (3, cfg.steps, 64, 64, 3)
+    assert recs["rssm"]["predicted_reward"].shape == (3, cfg.steps) and "predicted_reward" not in recs["oracle"]
+    assert np.isfinite(recs["tssm"]["predicted_reward"]).all() and "predicted_flat" in res["tssm"]
     assert res["oracle"]["nc_final"] > res["random"]["nc_final"]
     for f in ("results.json", "results.csv", "results.md", "paired.json", "nc_per_step.png"):
         assert (out / f).stat().st_size > 0
