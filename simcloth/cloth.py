@@ -1236,13 +1236,13 @@ def _settle(
 
 def _solver_mode(solver: str, cap: int, cpu: bool) -> str:
     """The solver a ``ClothConfig.solver`` means for a tile of ``cap`` particles. "auto": on the CPU the resident
-    step (the fewest launches: measured 10-40 % faster than fused there, docs/benchmarks.md); on a GPU the split
-    launches, the only solver yet measured on one (the block kernels are compile-checked for sm_90 but have not
-    run on a GPU). An explicit block solver whose tile cannot fit a GPU block is an error (the launch would fail
-    with an unhelpful message)."""
+    step (the fewest launches: measured 10-40 % faster than fused there); on a GPU the fused substeps where the
+    tile fits a block (on an H100, 64x64 towel at 1,024 envs: fused 133, split 127, resident 90 transitions/s), else
+    the split launches (docs/benchmarks.md). An explicit block solver whose tile cannot fit a GPU block is an error
+    (the launch would fail with an unhelpful message)."""
     limit = {"resident": RESIDENT_MAX_CAPACITY, "fused": FUSED_MAX_CAPACITY}
     if solver == "auto":
-        return "resident" if cpu else "split"
+        return "resident" if cpu else "fused" if cap <= FUSED_MAX_CAPACITY else "split"
     if solver in limit and not cpu and cap > limit[solver]:
         raise ValueError(f"cloth.solver: {solver!r} holds at most {limit[solver]} particles per env in a GPU block's "
                          f"shared memory, this mesh needs a tile of {cap}; 'split' has no limit")

@@ -364,10 +364,12 @@ def test_block_kernels_write_tiles_only_in_lockstep():
 
 
 def test_solver_choice():
-    """``auto`` is the resident step on the CPU and the split launches on a GPU (the only solver measured there so
-    far); an explicit block solver whose tile cannot fit a GPU block is refused up front with the reason."""
+    """``auto`` is the resident step on the CPU and on a GPU the fused substeps (the fastest there) while the tile
+    fits a block, else the split launches; an explicit block solver whose tile cannot fit a GPU block is refused
+    up front with the reason."""
     from simcloth.cloth import FUSED_MAX_CAPACITY, RESIDENT_MAX_CAPACITY, _solver_mode
-    assert _solver_mode("auto", 4096, cpu=False) == "split"
+    assert _solver_mode("auto", 4096, cpu=False) == "fused"
+    assert _solver_mode("auto", FUSED_MAX_CAPACITY + 1024, cpu=False) == "split"
     assert _solver_mode("auto", FUSED_MAX_CAPACITY + 1024, cpu=True) == "resident"
     assert _solver_mode("fused", FUSED_MAX_CAPACITY, cpu=False) == "fused"
     assert _solver_mode("resident", RESIDENT_MAX_CAPACITY, cpu=False) == "resident"

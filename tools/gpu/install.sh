@@ -4,6 +4,7 @@
 # training benchmarks) can run. See ../../docs/benchmarks.md.
 # Bundle with the project's venv active (`. .venv/bin/activate && bash ../shared/gpu/bundle.sh`): outside it the
 # bundle follows the system python's packages (warp 1.19.0, no MuJoCo, MJX or zarr wheels).
+# Then `bash tools/gpu/extra_wheels.sh` adds the two wheels the bundle leaves out (triangle, google-crc32c).
 set -euo pipefail
 if [ ! -d /tmp/site/warp ] && [ -f /tmp/warp.part.00 ] && [ -f /tmp/warp.part.01 ]; then
   cat /tmp/warp.part.00 /tmp/warp.part.01 > /tmp/warp.tar.xz

@@ -13,8 +13,9 @@ bash tools/gpu/install.sh
 # XLA's default command-buffer set (debug_options_flags.cc) plus WHILE and CONDITIONAL.
 WB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION,WHILE,CONDITIONAL"
 run() {  # label, time limit, flags, then the benchmark and its arguments
-  local label=$1 limit=$2 flags=$3; shift 3
-  XLA_FLAGS="${XLA_FLAGS:-} $flags" timeout "$limit" python3 "$@" 2>&1 | tee -a "$OUT/knobs.log" | grep '^{' \
+  local label=$1 limit=$2 f; f=$(echo ${XLA_FLAGS:-} $3); shift 3
+  # no XLA_FLAGS at all for a baseline: XLA reads a non-flag value (even " ") as a file of flags and aborts
+  env -u XLA_FLAGS ${f:+"XLA_FLAGS=$f"} timeout "$limit" python3 "$@" 2>&1 | tee -a "$OUT/knobs.log" | grep '^{' \
     | sed "s/}$/, \"variant\": \"$label\"}/" | tee -a "$OUT/knobs.jsonl"
 }
 BF=(--set model.compute_dtype=bfloat16)
