@@ -152,6 +152,27 @@ def _close(a, b, tol=1e-5):
     jax.tree.map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=tol, rtol=tol), a, b)
 
 
+def test_prior_reward_term_trains_the_reward_planning_scores(tiny):
+    """``loss.prior_reward_scale`` adds the reward loss of the prior states (those imagination gives the reward head)
+    to the loss, and its gradient reaches the networks that make the prior, not just the reward head."""
+    from worldmodel.config import LossConfig
+    from worldmodel.losses import world_model_loss
+
+    model = tiny[0]
+    images, actions, is_first = _inputs(first_at=3)
+    batch = {"images": images, "targets": images, "actions": actions, "is_first": is_first,
+             "rewards": jax.random.uniform(jax.random.key(5), (B, T), minval=-0.5, maxval=0.5)}
+    key = jax.random.key(0)
+    loss = lambda m, s: world_model_loss(m, batch, key, 0, m.cfg, LossConfig(prior_reward_scale=s))  # noqa: E731
+    base, m0 = loss(model, 0.0)
+    both, m1 = loss(model, 0.5)
+    assert "prior_reward_loss" not in m0 and float(m1["prior_reward_mse"]) > 0
+    np.testing.assert_allclose(both, base + 0.5 * m1["prior_reward_loss"], rtol=1e-5)
+    grads = nnx.grad(lambda m: loss(m, 1.0)[0] - loss(m, 0.0)[0])(model)
+    moved = {path[0].key for path, g in jax.tree_util.tree_leaves_with_path(grads) if float(jnp.abs(g).max()) > 0}
+    assert "reward_head" in moved and moved & {"prior_net", "prior_out"}  # TSSM, RSSM
+
+
 def test_shapes_and_decode(tiny):
     model, observe, _, imagine = tiny
     images, actions, is_first = _inputs()

@@ -216,6 +216,8 @@ class LossConfig:
     free_nats: float = 1.0  # applied to the batch-mean KL (each balancing side separately)
     image_scale: float = 1.0  # weight of the image reconstruction term
     reward_scale: float = 1.0  # weight of the reward term
+    # weight of the same reward term on the prior states (the planner's), trained through the prior; 0 = off
+    prior_reward_scale: float = 0.0
     overshooting_distance: int = 1  # RSSM latent overshooting; 1 = off
     overshooting_scale: float = 0.1  # weight of the overshooting KL term (overshooting_distance >= 2)
     overshooting_warmup: int = 0  # steps over which the overshooting KL ramps up linearly
@@ -223,6 +225,7 @@ class LossConfig:
     def __post_init__(self):
         check(0.0 <= self.kl_balance <= 1.0, "kl_balance", "must be in [0, 1]")
         check(self.free_nats >= 0.0, "free_nats", "must be >= 0")
+        check(self.prior_reward_scale >= 0.0, "prior_reward_scale", "must be >= 0")
         check(self.overshooting_distance >= 1, "overshooting_distance", "must be >= 1")
         check(self.overshooting_warmup >= 0, "overshooting_warmup", "must be >= 0")
 

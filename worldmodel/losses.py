@@ -9,6 +9,8 @@ have no incoming reward. (TransDreamer instead divides sums over time by a fixed
 * reward: ``mse`` = squared error, or ``nll`` = unit-sigma Gaussian negative log-likelihood.
 * KL with balancing: ``kl_scale * ((1 - b) * max(KL(q || sg p), free) + b * max(KL(sg q || p), free))`` with
   b = ``kl_balance`` (the share of the gradient that moves the prior) and free nats applied to the batch mean.
+* prior reward (``prior_reward_scale`` > 0, off by default): the reward term again on the prior states (prior mean,
+  the states imagination gives the planner's reward), its gradient reaching the prior and the transition.
 * RSSM latent overshooting (distance D >= 2): ``overshooting_scale * warmup(step) * max(mean KL, free)`` over
   valid (t, d = 2..D) pairs, the posterior target held fixed.
 """
@@ -68,6 +70,10 @@ def world_model_loss(model, batch, key, step, model_cfg: ModelConfig, cfg: LossC
     everywhere = jnp.ones_like(is_first)
     kl_loss, kl_raw = balanced_kl(post, prior, everywhere, cfg)
     loss = cfg.image_scale * img + cfg.reward_scale * rew + kl_loss
+    if cfg.prior_reward_scale > 0:  # the reward of the states imagination produces (prior mean), as planning scores it
+        r_prior = model.reward_head(dists.features(prior))[..., 0]
+        prior_rew = _masked_mean(reward_loss(r_prior, batch["rewards"], model_cfg.reward.loss), r_valid)
+        loss = loss + cfg.prior_reward_scale * prior_rew
     metrics = {
         "image_loss": img,
         "reward_loss": rew,
@@ -78,6 +84,9 @@ def world_model_loss(model, batch, key, step, model_cfg: ModelConfig, cfg: LossC
         "post_entropy": jnp.mean(dists.entropy(dists.stats_of(post))),
         "prior_entropy": jnp.mean(dists.entropy(dists.stats_of(prior))),
     }
+    if cfg.prior_reward_scale > 0:
+        metrics["prior_reward_loss"] = prior_rew
+        metrics["prior_reward_mse"] = _masked_mean((r_prior - batch["rewards"]) ** 2, r_valid)
     if model.kind == "rssm" and cfg.overshooting_distance >= 2:
         terms = model.overshoot(post, batch["actions"], is_first, cfg.overshooting_distance, k_os)
         kls = jnp.stack([k for k, _ in terms])
