@@ -70,10 +70,6 @@ def world_model_loss(model, batch, key, step, model_cfg: ModelConfig, cfg: LossC
     everywhere = jnp.ones_like(is_first)
     kl_loss, kl_raw = balanced_kl(post, prior, everywhere, cfg)
     loss = cfg.image_scale * img + cfg.reward_scale * rew + kl_loss
-    if cfg.prior_reward_scale > 0:  # the reward of the states imagination produces (prior mean), as planning scores it
-        r_prior = model.reward_head(dists.features(prior))[..., 0]
-        prior_rew = _masked_mean(reward_loss(r_prior, batch["rewards"], model_cfg.reward.loss), r_valid)
-        loss = loss + cfg.prior_reward_scale * prior_rew
     metrics = {
         "image_loss": img,
         "reward_loss": rew,
@@ -84,7 +80,10 @@ def world_model_loss(model, batch, key, step, model_cfg: ModelConfig, cfg: LossC
         "post_entropy": jnp.mean(dists.entropy(dists.stats_of(post))),
         "prior_entropy": jnp.mean(dists.entropy(dists.stats_of(prior))),
     }
-    if cfg.prior_reward_scale > 0:
+    if cfg.prior_reward_scale > 0:  # the reward of the states imagination produces (prior mean), as planning scores it
+        r_prior = model.reward_head(dists.features(prior))[..., 0]
+        prior_rew = _masked_mean(reward_loss(r_prior, batch["rewards"], model_cfg.reward.loss), r_valid)
+        loss = loss + cfg.prior_reward_scale * prior_rew
         metrics["prior_reward_loss"] = prior_rew
         metrics["prior_reward_mse"] = _masked_mean((r_prior - batch["rewards"]) ** 2, r_valid)
     if model.kind == "rssm" and cfg.overshooting_distance >= 2:
