@@ -58,7 +58,8 @@ class ClothConfig:
     self_collision: bool = True
     self_collision_every: int = 1  # resolve cloth-cloth contacts every N-th substep (N > 1 trades accuracy for speed)
     self_collision_skin: float = 0.75  # neighbour-list margin in contact distances; lists rebuilt after a skin/2 move
-    self_collision_neighbors: int = 64  # neighbour-list capacity per particle (overflow is counted: skin_stats)
+    # neighbour-list capacity per particle (overflow is counted: skin_stats); 64 overflowed on crumpled 64x64 towels
+    self_collision_neighbors: int = 128
     # "resident": a control step in one launch, an env's cloth in one block's shared memory; "fused": a substep in
     # four such launches; "split": a launch per pass; "auto": resident on the CPU, split on a GPU (docs/simcloth.md)
     solver: str = "auto"
