@@ -64,6 +64,11 @@ def _tiers(run: Path, set_name: str) -> tuple[float, ...]:
     return tuple(table.get("tiers", EvalConfig().tiers))
 
 
+def _per_run(recs: list[dict], table: dict) -> dict[str, list[float]]:
+    """Each metric of ``table`` (name -> function of a record) for each run's record."""
+    return {key: [value(r) for r in recs] for key, value in table.items()}
+
+
 def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000, seed: int = 0) -> dict:
     """Per-run and pooled paired differences between the agents that every eval folder in ``runs`` holds (or
     ``agents``, which every live set must hold; a replay compares those of them it holds)."""
@@ -122,9 +127,9 @@ def compare(runs: list, agents: list[str] | None = None, resamples: int = 10_000
                                               resamples, seed)
         else:  # the split into flattening and keeping (unpaired: see STEP_METRICS)
             for a in common:
-                means[a].update({key: [value(r) for r in recs[a]] for key, value in STEP_METRICS.items()})
-            entry["planned"] = {a: {key: [value(r) for r in recs[a]] for key, value in PLAN_METRICS.items()}
-                                for a in common if all("predicted_reward" in r for r in recs[a])}
+                means[a].update(_per_run(recs[a], STEP_METRICS))
+            entry["planned"] = {a: _per_run(recs[a], PLAN_METRICS) for a in common
+                                if all("predicted_reward" in r for r in recs[a])}
     if not out["sets"]:
         raise ValueError("the eval folders share no eval set")
     return out
