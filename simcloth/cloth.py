@@ -15,8 +15,9 @@ CPU.
 All envs share one topology; env e owns particles ``[e*N, (e+1)*N)`` of flat arrays. Per-env parameters (scale,
 inverse mass, compliance, friction) are arrays of length E. Self-collision walks per-particle neighbour (Verlet)
 lists: every partner within h + skin that the rest-pose filter allows, sorted by id. An env's lists are rebuilt
-once one of its particles has moved more than skin/2 since the last build, so no contact within h is missed and
-the result does not depend on the skin. Rebuilds counting-sort the particles into a per-env hash of cells
+once two of its particles may have approached by more than the skin since the last build (the box of their
+displacements has a diagonal longer than the skin; min/max atomics, exact in any order), so no contact within h
+is missed and the result does not depend on the skin. Rebuilds counting-sort the particles into a per-env hash of cells
 (key = env · T + bucket): envs never share a bucket, so the cost does not grow with the batch. (``wp.HashGrid``
 wraps cell coordinates modulo its dimensions, which made every env of a batch land in the same buckets.)
 
@@ -57,7 +58,7 @@ class ClothConfig:
     self_friction: float = 0.6  # Coulomb-like coefficient between touching cloth particles
     self_collision: bool = True
     self_collision_every: int = 1  # resolve cloth-cloth contacts every N-th substep (N > 1 trades accuracy for speed)
-    self_collision_skin: float = 0.75  # neighbour-list margin in contact distances; lists rebuilt after a skin/2 move
+    self_collision_skin: float = 0.5  # neighbour-list margin in contact distances (docs/simcloth.md: 0.5 fastest on GPUs)
     # neighbour-list capacity per particle (overflow is counted: skin_stats); 64 overflowed on crumpled 64x64 towels
     self_collision_neighbors: int = 128
     # "resident": a control step in one launch, an env's cloth in one block's shared memory; "fused": a substep in
@@ -99,7 +100,7 @@ FUSED_MAX_SHARED_BYTES = 160 * 1024  # shared memory the block kernels may use p
 # fused substep kernels, 6,144 for the resident control step (two positions a particle)
 FUSED_MAX_CAPACITY = FUSED_MAX_SHARED_BYTES // 12 // 1024 * 1024
 RESIDENT_MAX_CAPACITY = FUSED_MAX_SHARED_BYTES // 24 // 1024 * 1024
-RESIDENT_EXTRA_SHARED = 64  # bytes the resident kernel uses beside its two tiles (barrier tile, block reduction)
+BLOCK_EXTRA_SHARED = 64  # bytes a block kernel uses beside its position tiles (barrier tile, block reductions)
 ROW = wp.constant(16)  # hash buckets per row of cells along x: a row's neighbouring cells are neighbouring buckets
 
 
@@ -175,31 +176,73 @@ def _may_touch(rest_pos: wp.array(dtype=wp.vec3), li: int, lj: int, s_e: float, 
     return far or wp.abs(dr[2]) > layer_dz
 
 
+NO_SPREAD = 1.0e30  # an empty displacement box: lo = +NO_SPREAD, hi = -NO_SPREAD
+
+
+@wp.func
+def _flag_stale(e: int, lo: wp.vec3, hi: wp.vec3, skin: float, parity: int, stale: wp.array2d(dtype=wp.int32)):
+    """Flag env e for a neighbour-list rebuild once the box of its particles' displacements since the last build
+    (componentwise ``lo``..``hi``) has a diagonal longer than the skin. Two particles then may have approached by
+    more than the skin; before that, a pair farther apart than h + skin at the build is still at least h apart
+    (no contact). A displacement common to all particles (cloth carried by the gripper) does not count, where a
+    per-particle test (|d| > skin / 2) would rebuild after half the skin.
+
+    ``stale`` has two rows used on alternate checks: this check sets row ``parity`` and clears the other one for
+    the next check, so no separate clearing launch (and no host sync) is needed.
+    """
+    stale[1 - parity, e] = 0
+    d = hi - lo
+    if d[0] >= 0.0 and wp.length(d) > skin:  # (d[0] < 0: no particle was checked)
+        stale[parity, e] = 1
+
+
+@wp.func
+def _block_max(x: float):
+    return wp.tile_extract(wp.tile_max(wp.tile(x)), 0)
+
+
+@wp.func
+def _block_spread(lo: wp.vec3, hi: wp.vec3):
+    """The (lo, hi) box over a thread block's per-thread boxes (every thread of the block must call it)."""
+    return (
+        -wp.vec3(_block_max(-lo[0]), _block_max(-lo[1]), _block_max(-lo[2])),
+        wp.vec3(_block_max(hi[0]), _block_max(hi[1]), _block_max(hi[2])),
+    )
+
+
 @wp.kernel
 def _skin_check(
     p: wp.array(dtype=wp.vec3),
     x_build: wp.array(dtype=wp.vec3),
     frozen: wp.array(dtype=wp.int32),
-    scale: wp.array(dtype=float),
     n: int,
-    half_skin: float,
-    parity: int,
-    stale: wp.array2d(dtype=wp.int32),
+    lo: wp.array(dtype=wp.vec3),
+    hi: wp.array(dtype=wp.vec3),
 ):
-    """Flag env e for a neighbour-list rebuild once any particle moved more than half the skin since the last
-    build: a pair farther apart than h + skin at the build is then still at least h apart (no contact).
-
-    ``stale`` has two rows used on alternate checks: this check sets row ``parity`` and clears the other one for
-    the next check, so no separate clearing launch (and no host sync) is needed.
-    """
+    """The box of each env's displacements since its last build, into ``lo``/``hi`` (see _flag_stale)."""
     i = wp.tid()
     e = i // n
-    if i - e * n == 0:
-        stale[1 - parity, e] = 0
     if frozen[e] != 0:
         return
-    if wp.length(p[i] - x_build[i]) > half_skin * scale[e]:
-        stale[parity, e] = 1
+    d = p[i] - x_build[i]
+    wp.atomic_min(lo, e, d)
+    wp.atomic_max(hi, e, d)
+
+
+@wp.kernel
+def _skin_flag(
+    scale: wp.array(dtype=float),
+    skin: float,
+    parity: int,
+    lo: wp.array(dtype=wp.vec3),
+    hi: wp.array(dtype=wp.vec3),
+    stale: wp.array2d(dtype=wp.int32),
+):
+    """Env e's rebuild flag from the box _skin_check gathered, which it empties for the next check."""
+    e = wp.tid()
+    _flag_stale(e, lo[e], hi[e], skin * scale[e], parity, stale)
+    lo[e] = wp.vec3(NO_SPREAD)
+    hi[e] = wp.vec3(-NO_SPREAD)
 
 
 @wp.kernel
@@ -723,7 +766,7 @@ def _solve_kernel(cap: int):
         anchor: wp.array(dtype=wp.int32),
         geodesic: wp.array2d(dtype=wp.float16),
         x_build: wp.array(dtype=wp.vec3),
-        half_skin: float,
+        skin: float,
         parity: int,
         check: int,
         stale: wp.array2d(dtype=wp.int32),
@@ -734,7 +777,7 @@ def _solve_kernel(cap: int):
         bd = wp.block_dim()
         base = e * n
         if check != 0 and lane == 0:
-            stale[1 - parity, e] = 0  # see _skin_check
+            stale[1 - parity, e] = 0  # see _flag_stale (frozen envs return below)
         if frozen[e] != 0:  # the same for the whole block, so no thread misses a barrier below
             for li in range(lane, n, bd):
                 p[base + li] = x[base + li]
@@ -746,6 +789,8 @@ def _solve_kernel(cap: int):
         _sweep(q, base, lane, ci, cj, crest, ckind, color_first, color_count, attached, s_e, inv_mass[e],
                stretch_alpha[e], bend_alpha[e], inv_dt2)
         la = anchor[e]
+        lo = wp.vec3(NO_SPREAD)
+        hi = wp.vec3(-NO_SPREAD)
         for li in range(lane, n, bd):
             i = base + li
             pi = q[li]
@@ -753,8 +798,12 @@ def _solve_kernel(cap: int):
                 pi = _tethered(pi, q[la], float(geodesic[la, li]) * s_e)
             p[i] = pi
             if check != 0:
-                if wp.length(pi - x_build[i]) > half_skin * s_e:
-                    stale[parity, e] = 1
+                lo = wp.min(lo, pi - x_build[i])
+                hi = wp.max(hi, pi - x_build[i])
+        if check != 0:  # the same for the whole block
+            lo, hi = _block_spread(lo, hi)
+            if lane == 0:
+                _flag_stale(e, lo, hi, skin * s_e, parity, stale)
 
     return solve
 
@@ -951,7 +1000,7 @@ def _resident_blocks(cap: int) -> int:
     shared memory (up to 4,096 particles), else 1. Unbounded, the compiler gives the kernel 175 registers per thread
     (sm_90), so only one 256-thread block would run per multiprocessor and it would idle at each of the ~230 block
     barriers of a substep; for two it caps them at 128 (120 bytes spilled)."""
-    return 2 if 2 * (24 * cap + RESIDENT_EXTRA_SHARED) <= 227 * 1024 else 1
+    return 2 if 2 * (24 * cap + BLOCK_EXTRA_SHARED) <= 227 * 1024 else 1
 
 
 def _resident_kernel(cap: int, chunk: int, threads: int):
@@ -1004,7 +1053,7 @@ def _resident_kernel(cap: int, chunk: int, threads: int):
         every: int,
         force: int,
         rest_pos: wp.array(dtype=wp.vec3),
-        half_skin: float,
+        skin: float,
         inv_cell: float,
         table: int,
         thickness: float,
@@ -1059,7 +1108,8 @@ def _resident_kernel(cap: int, chunk: int, threads: int):
             pa = wp.vec3(0.0)
             if la < n:
                 pa = ps[la]  # the grasped anchor: attached, so the tether below never writes it
-            moved = int(0)
+            lo = wp.vec3(NO_SPREAD)
+            hi = wp.vec3(-NO_SPREAD)
             for r in range(rounds):
                 li, on = _slot(r, lane, n)
                 i = base + li
@@ -1067,14 +1117,14 @@ def _resident_kernel(cap: int, chunk: int, threads: int):
                 pulled = la < n and attached[i] == 0
                 if pulled:
                     pi = _tethered(pi, pa, float(geodesic[la, li]) * s_e)
-                if grid_now != 0:  # (Warp's `and` does not short-circuit, and x_build is a stub without lists)
-                    if wp.length(pi - x_build[i]) > half_skin * s_e:
-                        moved = 1
+                if grid_now != 0:  # (x_build is a stub without lists)
+                    lo = wp.min(lo, pi - x_build[i])
+                    hi = wp.max(hi, pi - x_build[i])
                 wp.tile_scatter_masked(ps, li, pi, pulled and on)
             stale = int(0)
             if grid_now != 0:  # the same for the whole block, as are the branches on ``stale`` below
-                stale = wp.tile_extract(wp.tile_max(wp.tile(moved)), 0)
-                if s == 0 and force != 0:
+                lo, hi = _block_spread(lo, hi)
+                if wp.length(hi - lo) > skin * s_e or (s == 0 and force != 0):  # see _flag_stale
                     stale = 1
             if stale != 0:
                 sort_env(e, lane, ps, base, scale, inv_cell, n, table, sync, cell, key, slot, count, start, items)
@@ -1320,10 +1370,15 @@ class ClothSolver:
         self.grid_items = wp.zeros(ms, dtype=wp.int32, device=dev)
         self.grid_count = wp.zeros(tb, dtype=wp.int32, device=dev)
         self.grid_start = wp.zeros(tb, dtype=wp.int32, device=dev)
+        # a particle's partners contiguous: slot k of all particles contiguous (the transposed view, which GPU
+        # warps would read coalesced) made the fused contact kernel 34 % slower on an H200 (docs/benchmarks.md)
         self.nbr = wp.zeros((ms, cfg.self_collision_neighbors if sc else 1), dtype=wp.int32, device=dev)
         self.nbr_count = wp.zeros(ms, dtype=wp.int32, device=dev)
         self.x_build = wp.zeros(ms, dtype=wp.vec3, device=dev)
         self.stale = wp.ones((2, num_envs), dtype=wp.int32, device=dev)
+        # each env's box of displacements since its build (the split launches' check; see _flag_stale)
+        self.spread_lo = wp.full(num_envs, wp.vec3(NO_SPREAD), dtype=wp.vec3, device=dev)
+        self.spread_hi = wp.full(num_envs, wp.vec3(-NO_SPREAD), dtype=wp.vec3, device=dev)
         self.contacts = wp.zeros(m, dtype=wp.int32, device=dev)
         # diagnostics over the solver's life, per env (see skin_stats)
         self.rebuilds = wp.zeros(num_envs, dtype=wp.int32, device=dev)
@@ -1336,12 +1391,14 @@ class ClothSolver:
         return {"rebuilds": self.rebuilds.numpy(), "overflow": self.overflow.numpy(), "peak": self.peak.numpy()}
 
     def _skin_launches(self, p: wp.array, frozen: wp.array, scale: wp.array, parity: int, rec: dict) -> tuple:
-        """``(check, rebuild)``: the recorded staleness check, and the steps (callables) that rebuild stale envs'
+        """``(check, rebuild)``: the recorded launches of the staleness check, and the steps (callables) that rebuild stale envs'
         lists from ``p``: the counting sort of their particles into buckets, then the lists."""
         n, m, cfg = self.n, self.num_envs * self.n, self.cfg
         reach = (1.0 + cfg.self_collision_skin) * self.thickness
-        check = wp.launch(_skin_check, dim=m, inputs=[p, self.x_build, frozen, scale, n, 0.5 * self.skin, parity],
-                          outputs=[self.stale], **rec)
+        check = [wp.launch(_skin_check, dim=m, inputs=[p, self.x_build, frozen, n],
+                           outputs=[self.spread_lo, self.spread_hi], **rec),
+                 wp.launch(_skin_flag, dim=self.num_envs, inputs=[scale, self.skin, parity],
+                           outputs=[self.spread_lo, self.spread_hi, self.stale], **rec)]
         if self.mode == "fused":
             threads = self.block_threads
             sort = [wp.launch(self._grid, dim=(self.num_envs, threads), block_dim=threads,
@@ -1368,7 +1425,8 @@ class ClothSolver:
         """Rebuild stale envs' lists; ``checked``: the staleness flags were already set (by the fused solve)."""
         check, rebuild = cmds
         if not checked:
-            check.launch()
+            for run in check:
+                run.launch()
         # On the CPU kernels run synchronously, so reading the flags costs nothing and skips the rebuild launches
         # (each costs a few us even when every thread exits at once). GPUs never wait: stale envs rebuild on the
         # device and the others' threads return early.
@@ -1388,7 +1446,7 @@ class ClothSolver:
             cfg.damping, cfg.max_speed, self.ci, self.cj, self.crest, self.ckind, self.color_first, self.color_count,
             pr["scale"], pr["inv_mass"], pr["stretch_alpha"], pr["bend_alpha"], 1.0 / (sub_dt * sub_dt), self.anchor,
             self.geodesic, pr["table_mu"], pr["self_mu"], fingers_on, self.finger_half, int(cfg.self_collision),
-            cfg.self_collision_every, 0, self.rest_pos, 0.5 * self.skin, 1.0 / reach, self.table, self.thickness,
+            cfg.self_collision_every, 0, self.rest_pos, self.skin, 1.0 / reach, self.table, self.thickness,
             reach, self.layer_dz, cfg.separation_speed * sub_dt, 1.0 / sub_dt, n, self.grid_cell, self.grid_key,
             self.grid_slot, self.grid_count, self.grid_start, self.grid_items, self.x_build, self.nbr, self.nbr_count,
             self.rebuilds, self.overflow, self.peak], outputs=[self.p2], **rec)
@@ -1419,7 +1477,7 @@ class ClothSolver:
                 x, v, frozen, self.attached, self.attach_offset, tip, 0, 0.0, sub_dt, cfg.gravity, cfg.damping,
                 cfg.max_speed, self.ci, self.cj, self.crest, self.ckind, self.color_first, self.color_count,
                 pr["scale"], pr["inv_mass"], pr["stretch_alpha"], pr["bend_alpha"], inv_dt2, self.anchor,
-                self.geodesic, self.x_build, 0.5 * self.skin, 0, 0, self.stale, n], outputs=[self.p], **rec)
+                self.geodesic, self.x_build, self.skin, 0, 0, self.stale, n], outputs=[self.p], **rec)
             solve_passes = [solve]  # the skin check runs inside it
         else:
             predict = wp.launch(_predict, dim=m, inputs=[x, v, frozen, self.attached, self.attach_offset, tip, n, 0,

@@ -316,17 +316,17 @@ def test_kernels_compile_for_an_h100_without_one(tmp_path):
     ``resident`` may use stay within an H100's 227 kB of shared memory per block, and two resident blocks of the
     64x64 towel's tile fit one multiprocessor."""
     import json
-    from simcloth.cloth import FUSED_MAX_CAPACITY, RESIDENT_EXTRA_SHARED, RESIDENT_MAX_CAPACITY, _resident_blocks
+    from simcloth.cloth import FUSED_MAX_CAPACITY, BLOCK_EXTRA_SHARED, RESIDENT_MAX_CAPACITY, _resident_blocks
     kernels = _simulator_kernels((1024, FUSED_MAX_CAPACITY), (RESIDENT_MAX_CAPACITY,))
     modules = {k.module.name: k.module for k in kernels}
     for name, module in modules.items():
         assert wp.compile_aot_module(module, arch=90, module_dir=tmp_path / name), name
     smem = {k: v for f in tmp_path.glob("*/*.meta") for k, v in json.loads(f.read_text()).items()}
     assert smem and not any("backward" in k for k in smem)
-    assert max(smem.values()) == 12 * FUSED_MAX_CAPACITY <= 227 * 1024
+    assert 12 * FUSED_MAX_CAPACITY <= max(smem.values()) <= 12 * FUSED_MAX_CAPACITY + BLOCK_EXTRA_SHARED <= 227 * 1024
     # the resident kernel's two tiles and a few bytes more: what _resident_blocks assumes
     (resident,) = [v for k, v in smem.items() if "resident" in k]
-    assert 24 * RESIDENT_MAX_CAPACITY < resident <= 24 * RESIDENT_MAX_CAPACITY + RESIDENT_EXTRA_SHARED
+    assert 24 * RESIDENT_MAX_CAPACITY < resident <= 24 * RESIDENT_MAX_CAPACITY + BLOCK_EXTRA_SHARED
     assert _resident_blocks(4096) == 2 and _resident_blocks(RESIDENT_MAX_CAPACITY) == 1
 
 
@@ -434,8 +434,8 @@ def _brute_force_contacts(solver, mesh, p):
 
 
 def test_neighbour_lists_find_every_contact_the_brute_force_finds():
-    """Lists built on a folded towel hold every contact; after moves below skin/2 they still do, without a
-    rebuild -- and a move past skin/2 flags the env."""
+    """Lists built on a folded towel hold every contact; after moves that bring no two particles closer by more
+    than the skin they still do, without a rebuild -- and a move that may flags the env."""
     from simcloth.cloth import _collide
 
     mesh, _, solver, _, _, params = _solver_case(res=20)
@@ -469,20 +469,25 @@ def test_neighbour_lists_find_every_contact_the_brute_force_finds():
     np.testing.assert_array_equal(contacts(p0), truth.sum(1))
     assert solver.skin_stats()["overflow"].sum() == 0
 
-    # every particle moves 0.45 skin in a random direction: still within the lists' guarantee
+    def stale_after_check(p, parity):
+        solver.p.assign(p)
+        for launch in skin[parity][0]:  # the check alone
+            launch.launch()
+        return int(solver.stale.numpy()[parity, 0])
+
+    # Every particle moves at random within a box of diagonal 0.95 skin, and all together 2 skins along x (a
+    # common move changes no distance): still within the lists' guarantee, though most moved farther than skin/2.
     rng = np.random.default_rng(1)
-    step = rng.normal(size=p0.shape)
-    step *= 0.45 * solver.skin / np.linalg.norm(step, axis=1, keepdims=True)
+    step = rng.uniform(-0.5, 0.5, p0.shape) * (0.95 * solver.skin / np.sqrt(3)) + [2 * solver.skin, 0, 0]
     p1 = (p0 + step).astype(np.float32)
-    solver.p.assign(p1)
-    skin[1][0].launch()  # the next check (flag row 1) alone: nobody moved past skin/2
-    assert int(solver.stale.numpy()[1, 0]) == 0
+    assert stale_after_check(p1, 1) == 0
     np.testing.assert_array_equal(contacts(p1), _brute_force_contacts(solver, mesh, p1).sum(1))
-    p2 = p1.copy()
-    p2[7] = p0[7] + np.array([0.55 * solver.skin, 0, 0], np.float32)
-    solver.p.assign(p2)
-    skin[0][0].launch()
-    assert int(solver.stale.numpy()[0, 0]) == 1
+    # one particle 1.05 skins from where the others stay: two may have approached by more than the skin
+    p2 = p0.copy()
+    p2[7] += np.array([1.05 * solver.skin, 0, 0], np.float32)
+    assert stale_after_check(p2, 0) == 1
+    p2[7] = p0[7] + np.array([0.95 * solver.skin, 0, 0], np.float32)
+    assert stale_after_check(p2, 1) == 0
 
 
 def _drop_folded(res, **cloth):

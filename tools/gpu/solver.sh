@@ -5,6 +5,7 @@
 #
 #   ENVS="256 1024" bash tools/gpu/solver.sh   (default: ENVS=1024)
 #   VARIANTS="resident-256 fused-256" bash tools/gpu/solver.sh   (a subset, in this order, when time is short)
+#   VARIANTS="fused-256:self_collision_skin=1.5,self_collision_layout=rows" ...   (extra --cloth overrides)
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/solver}; mkdir -p "$OUT"
@@ -16,9 +17,11 @@ sim() {  # label, repeats, then --cloth overrides
     | grep '^{' | sed "s/}$/, \"variant\": \"$label\"}/" | tee -a "$OUT/sim.jsonl"
 }
 for v in ${VARIANTS:-resident-256 fused-256 split resident-128}; do  # most important first: a call may run out
-  case $v in
-    resident-*) sim "$v" 2 solver=resident solver_threads="${v#resident-}" ;;
-    fused-*) sim "$v" 1 solver=fused solver_threads="${v#fused-}" ;;
-    split) sim split 1 solver=split ;;
+  base=${v%%:*} extra=()
+  [[ $v == *:* ]] && IFS=, read -ra extra <<< "${v#*:}"
+  case $base in
+    resident-*) sim "$v" 2 solver=resident solver_threads="${base#resident-}" "${extra[@]}" ;;
+    fused-*) sim "$v" 1 solver=fused solver_threads="${base#fused-}" "${extra[@]}" ;;
+    split) sim "$v" 1 solver=split "${extra[@]}" ;;
   esac
 done
