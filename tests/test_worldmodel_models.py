@@ -282,8 +282,9 @@ def test_rssm_scan_unroll_gives_the_same_states():
 
 
 @pytest.mark.parametrize("name", ["tssm", "rssm"])
-def test_cpu_conv_forms_equal_the_library_layers(name):
-    """The im2col / sub-pixel convolutions used on the CPU backend compute what nnx.Conv / ConvTranspose do."""
+def test_conv_forms_equal_the_library_layers(name):
+    """The im2col convolutions of the CPU backend and the sub-pixel transposed ones (every backend) compute what
+    nnx.Conv / ConvTranspose do."""
     from worldmodel import layers
 
     cfg = load_config(CONFIGS / f"{name}.yaml").model
@@ -293,7 +294,7 @@ def test_cpu_conv_forms_equal_the_library_layers(name):
     x = jax.random.uniform(jax.random.key(0), (2, 64, 64, 3)) - 0.5
     # each form jitted as one program: op by op, the many small slices would each compile on their own
     conv = jax.jit(lambda layer, x, cpu: layers.conv(layer, x, cfg.encoder.stride, cpu=cpu), static_argnums=2)
-    deconv = jax.jit(lambda layer, y, cpu: layers.conv_transpose(layer, y, cfg.decoder.stride, cpu=cpu),
+    deconv = jax.jit(lambda layer, y, library: layers.conv_transpose(layer, y, cfg.decoder.stride, library),
                      static_argnums=2)
     for layer in encoder.convs:
         a, b = conv(layer, x, True), conv(layer, x, False)
@@ -301,7 +302,7 @@ def test_cpu_conv_forms_equal_the_library_layers(name):
         x = jax.nn.relu(b)
     y = decoder.dense(jax.random.normal(jax.random.key(1), (2, cfg.feature_dim)))[:, None, None, :]
     for layer in decoder.deconvs:
-        a, b = deconv(layer, y, True), deconv(layer, y, False)
+        a, b = deconv(layer, y, False), deconv(layer, y, True)
         assert a.shape == b.shape
         _close(a, b, tol=1e-4)
         y = jax.nn.elu(b)
@@ -309,7 +310,7 @@ def test_cpu_conv_forms_equal_the_library_layers(name):
 
 
 @pytest.mark.parametrize("k, h, w", [(6, 5, 4), (5, 1, 1)])
-def test_cpu_transposed_conv_forms_have_the_library_gradients(k, h, w):
+def test_transposed_conv_forms_have_the_library_gradients(k, h, w):
     """The col2im form's hand-written gradient equals the library layer's (also on a 1x1 input)."""
     from worldmodel import layers
 
@@ -324,7 +325,7 @@ def test_cpu_transposed_conv_forms_have_the_library_gradients(k, h, w):
         graphdef, params = nnx.split(layer)
         return jax.jit(jax.grad(f, argnums=(0, 1)))(params, x)
 
-    got, want = grads(cpu=True), grads(cpu=False)
+    got, want = grads(library=False), grads(library=True)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         _close(a, b, tol=1e-4)
 

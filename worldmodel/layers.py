@@ -149,34 +149,40 @@ def conv(layer: nnx.Conv, x, stride: int, cpu: bool | None = None):
 @jax.custom_vjp
 def _shift_sum(z):
     """y (N, h + J - 1, w + J - 1, C) with y[q, p] = sum_ab z[q - J + 1 + a, p - J + 1 + b, a, b] for z (N, h, w, J, J,
-    C), zero outside. The gradient is written out because XLA would otherwise scatter into J x J zero tensors of
-    z's padded size (tens of GB at a decoder's size); it is J x J slices of the output gradient (im2col)."""
+    C), zero outside, summed in float32 as a library convolution accumulates (summed in bfloat16, the TSSM's loss
+    after 20 bfloat16 updates on an H100 was 3,499 against the library layer's 3,443; now 3,458). The gradient is
+    written out because XLA would otherwise scatter into J x J zero tensors of z's padded size (tens of GB at a
+    decoder's size); it is J x J slices of the output gradient (im2col)."""
     J = z.shape[3]
     zp = jnp.pad(z, ((0, 0), (J - 1, J - 1), (J - 1, J - 1), (0, 0), (0, 0), (0, 0)))
     qh, qw = z.shape[1] + J - 1, z.shape[2] + J - 1
-    return sum(zp[:, a: a + qh, b: b + qw, a, b] for a in range(J) for b in range(J))
+    return sum(zp[:, a: a + qh, b: b + qw, a, b].astype(jnp.float32) for a in range(J) for b in range(J))
 
 
 def _shift_sum_fwd(z):
-    return _shift_sum(z), z.shape
+    return _shift_sum(z), (z.shape, jnp.zeros((), z.dtype))  # (a dtype is no valid residual; a scalar of it is)
 
 
-def _shift_sum_bwd(shape, g):
+def _shift_sum_bwd(res, g):
+    shape, dtype = res[0], res[1].dtype
     _, h, w, J = shape[:4]
     taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + w] for a in range(J) for b in range(J)]
-    return (jnp.stack(taps, 3).reshape(shape),)
+    return (jnp.stack(taps, 3).reshape(shape).astype(dtype),)
 
 
 _shift_sum.defvjp(_shift_sum_fwd, _shift_sum_bwd)
 
 
-def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, cpu: bool | None = None):
-    """``layer(x)`` (VALID, ``stride``); on the CPU backend as one stride-1 convolution whose output channels are
-    the stride x stride output phases, interleaved afterwards (sub-pixel form; equal up to rounding). That
-    convolution runs as col2im (:func:`_subpixel`): on a 2-core AMD EPYC its forward + backward beat im2col
-    on every decoder layer (TSSM decoder over 2,500 frames 14.6 -> 12.1 s, docs/benchmarks.md). The parameters
-    are the layer's own, so checkpoints and counts do not change."""
-    if _library_layer(cpu):
+def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, library: bool = False):
+    """``layer(x)`` (VALID, ``stride``) as one stride-1 convolution whose output channels are the stride x stride
+    output phases, interleaved afterwards (sub-pixel form; equal up to rounding), run as col2im
+    (:func:`_subpixel`); ``library``: the flax layer itself. Why on every backend: on a 2-core AMD EPYC its
+    forward + backward beat im2col on every decoder layer (TSSM decoder over 2,500 frames 14.6 -> 12.1 s), and on
+    an H100 cuDNN runs the library layer as an input-dilated convolution (zeros between the input pixels):
+    training went from 28.2 to 55.1 updates/s (TSSM, bfloat16), 11.0 to 38.3 (TSSM, float32) and 34.1 to 60.6
+    (RSSM, bfloat16; docs/benchmarks.md). The parameters are the layer's own, so checkpoints and counts do not
+    change."""
+    if library:
         return layer(x)
     dt = layer.dtype or x.dtype
     x, flip = x.astype(dt), layer.kernel[...].astype(dt)[::-1, ::-1]
