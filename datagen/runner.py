@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 import importlib.util
 import multiprocessing
 import os
@@ -78,10 +79,26 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def simulator_config(cfg: DatagenConfig) -> dict[str, Any]:
+    """The simulator a dataset is made with, defaults resolved: simcloth's env config with ``cfg.sim`` applied
+    (what every episode's env is built from, less garment kind, batch and start) and each garment kind's default
+    parameters. Kept in the manifest and compared on resume, since a default changed in the installed simcloth
+    would otherwise mix two simulators in one dataset without notice."""
+    import simcloth
+    from simcloth import garments
+
+    env = to_dict(simcloth.env_config(cfg.garment_kinds[0], image_size=cfg.image_size, **cfg.sim))
+    for key in ("garment", "num_envs", "init"):
+        del env[key]
+    resolved = {"env": env, "garment_defaults": {k: garments.default_params(k) for k in cfg.garment_kinds}}
+    return json.loads(json.dumps(resolved, sort_keys=True))  # as sidecars store it: lists, sorted keys
+
+
 def dataset_header(cfg: DatagenConfig) -> dict[str, Any]:
     """Everything about a dataset that is fixed by its config (the manifest minus segments)."""
     return {
         "config": to_dict(cfg),
+        "simulator": simulator_config(cfg),
         "seed": cfg.seed,
         "policies": list(POLICIES),
         "garments": list(cfg.garment_kinds),
@@ -158,7 +175,7 @@ def _store_claimed(root: Path, cfg: DatagenConfig, header: dict, index: int, raw
         problems = store.value_problems(arrays, len(header["policies"]), len(header["garments"]))
         if problems:
             raise ValueError(f"segment {index}: producer output out of range: " + "; ".join(problems))
-        dataset = {k: header[k] for k in ("config", "seed", "policies", "garments", "fields")}
+        dataset = {k: header[k] for k in ("config", "simulator", "seed", "policies", "garments", "fields")}
         side = store.write_segment(root, index, episodes.start, arrays, params, dataset=dataset,
                                    compression_level=cfg.compression_level)
         store.commit_segment(root, index, side)

@@ -3,7 +3,7 @@
 Layout, fields and the observation/action alignment are specified once in ``docs/dataset.md``. In short::
 
     DATASET/
-      manifest.json              format version, config, seed, versions, fields, per-segment records
+      manifest.json              format version, config, resolved simulator, seed, versions, fields, segments
       .manifest.lock             fcntl lock serialising manifest read-modify-write
       segments/seg-000000.zarr/  one zarr v3 group per segment, written once; _segment.json is its sidecar
       segments/.tmp-*/           segments being written (invisible to readers, removed after a crash)
@@ -365,6 +365,10 @@ def _config_differences(old: Mapping, new: Mapping, prefix: str = "") -> list[st
     return diffs
 
 
+def _without_sim(config: Mapping) -> dict:
+    return {k: v for k, v in config.items() if k != "sim"}
+
+
 def _fields_compatible(old: Mapping[str, dict], new: Mapping[str, dict]) -> bool:
     """Same fields and dtypes; shapes equal where both are known (a null dim is a not-yet-known count)."""
     def dims_ok(a, b):
@@ -416,9 +420,12 @@ def committed_episodes(root: str | Path, index: int) -> int | None:
 
 def _new_manifest(info: Mapping[str, Any], versions: Mapping[str, str]) -> dict:
     """An empty manifest, keys in their fixed order (the manifest's bytes are part of determinism)."""
-    return {"format_version": FORMAT_VERSION, "config": dict(info["config"]), "seed": info["seed"],
-            "versions": dict(versions), "policies": list(info["policies"]), "garments": list(info["garments"]),
-            "fields": {k: dict(v) for k, v in info["fields"].items()}, "segments": {}}
+    manifest = {"format_version": FORMAT_VERSION, "config": dict(info["config"])}
+    if "simulator" in info:  # (datasets begun before session 22 did not keep it)
+        manifest["simulator"] = info["simulator"]
+    return {**manifest, "seed": info["seed"], "versions": dict(versions), "policies": list(info["policies"]),
+            "garments": list(info["garments"]), "fields": {k: dict(v) for k, v in info["fields"].items()},
+            "segments": {}}
 
 
 def prepare_dataset(root: str | Path, header: Mapping[str, Any]) -> tuple[dict, list[str]]:
@@ -445,7 +452,16 @@ def prepare_dataset(root: str | Path, header: Mapping[str, Any]) -> tuple[dict, 
             notes.append(f"rebuilt {MANIFEST} from {len(committed)} segment sidecars")
         else:
             manifest = _new_manifest(header, header["versions"])
-        diffs = _config_differences(manifest["config"], header["config"])
+        if "simulator" in manifest:
+            # the resolved simulator decides, so overrides that pin a changed default's old value may resume
+            diffs = _config_differences(manifest["simulator"], header["simulator"], "simulator.")
+            diffs += _config_differences(_without_sim(manifest["config"]), _without_sim(header["config"]))
+            if diffs and diffs[0].startswith("simulator."):
+                diffs[0] += (" (if the installed simcloth changed this default, set the dataset's value under "
+                             "`sim:` in the config to continue)")
+        else:
+            diffs = _config_differences(manifest["config"], header["config"])
+            notes.append("the manifest predates resolved simulator configs: simcloth's defaults are not compared")
         for key in ("policies", "garments"):
             if list(manifest[key]) != list(header[key]):
                 diffs.append(f"{key}: dataset has {manifest[key]}, asked for {list(header[key])}")

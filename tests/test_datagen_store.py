@@ -183,6 +183,31 @@ def test_missing_segment_and_rebuilt_manifest(tmp_path):
     assert (ds.path / "manifest.json").read_bytes() == manifest
 
 
+def test_resume_compares_the_resolved_simulator(tmp_path):
+    """A simcloth default that changed since the dataset began stops the resume, naming it; pinning the dataset's
+    value under ``sim`` continues. Manifests from before this check resume as before, with a note."""
+    from simcloth.cloth import ClothConfig
+
+    ds = make(tmp_path / "d", tiny(episodes=2))
+    path = ds.path / "manifest.json"
+    m = json.loads(path.read_text())
+    skin = ClothConfig().self_collision_skin
+    assert m["simulator"]["env"]["cloth"]["self_collision_skin"] == skin
+    assert m["simulator"]["garment_defaults"]["towel"]["resolution"] > 0
+    m["simulator"]["env"]["cloth"]["self_collision_skin"] = skin + 0.25  # as if made with an older default
+    path.write_text(json.dumps(m))
+    with pytest.raises(store.DatasetError, match=rf"simulator\.env\.cloth\.self_collision_skin: dataset has "
+                                                 rf"{skin + 0.25}, asked for {skin} \(.*under `sim:`"):
+        generate(tiny(episodes=4), ds.path, producer=fake_producer, progress=False)
+    pinned = tiny(episodes=4, sim={"cloth": {"self_collision_skin": skin + 0.25}})
+    assert generate(pinned, ds.path, producer=fake_producer, progress=False).written == (1,)
+    del m["simulator"]
+    path.write_text(json.dumps(m))
+    summary = generate(tiny(episodes=5), ds.path, producer=fake_producer, progress=False)
+    assert summary.written == (2,) and any("predates" in n for n in summary.notes)
+    assert "simulator" not in json.loads(path.read_text())  # never claimed for segments made before
+
+
 def test_format_version_and_config_mismatch_refused(tmp_path):
     ds = make(tmp_path / "d")
     with pytest.raises(store.DatasetError, match="image_size: dataset has 16, asked for 32"):
