@@ -17,8 +17,8 @@ inverse mass, compliance, friction) are arrays of length E. Self-collision walks
 lists: every partner within h + skin that the rest-pose filter allows, sorted by id. An env's lists are rebuilt
 once two of its particles may have approached by more than the skin since the last build (the box of their
 displacements has a diagonal longer than the skin; min/max atomics, exact in any order), so no contact within h
-is missed and the result does not depend on the skin. Rebuilds counting-sort the particles into a per-env hash of cells
-(key = env · T + bucket): envs never share a bucket, so the cost does not grow with the batch. (``wp.HashGrid``
+is missed and the result does not depend on the skin. Rebuilds counting-sort the particles into a per-env hash of
+cells (key = env · T + bucket): envs never share a bucket, so the cost does not grow with the batch. (``wp.HashGrid``
 wraps cell coordinates modulo its dimensions, which made every env of a batch land in the same buckets.)
 
 One call of :meth:`ClothSolver.simulate` runs one primitive: control steps follow a precomputed gripper trajectory
@@ -58,7 +58,7 @@ class ClothConfig:
     self_friction: float = 0.6  # Coulomb-like coefficient between touching cloth particles
     self_collision: bool = True
     self_collision_every: int = 1  # resolve cloth-cloth contacts every N-th substep (N > 1 trades accuracy for speed)
-    self_collision_skin: float = 0.5  # neighbour-list margin in contact distances (docs/simcloth.md: 0.5 fastest on GPUs)
+    self_collision_skin: float = 0.5  # neighbour-list margin in contact distances (0.5: fastest on GPUs)
     # neighbour-list capacity per particle (overflow is counted: skin_stats); 64 overflowed on crumpled 64x64 towels
     self_collision_neighbors: int = 128
     # "resident": a control step in one launch, an env's cloth in one block's shared memory; "fused": a substep in
@@ -1370,8 +1370,8 @@ class ClothSolver:
         self.grid_items = wp.zeros(ms, dtype=wp.int32, device=dev)
         self.grid_count = wp.zeros(tb, dtype=wp.int32, device=dev)
         self.grid_start = wp.zeros(tb, dtype=wp.int32, device=dev)
-        # a particle's partners contiguous: slot k of all particles contiguous (the transposed view, which GPU
-        # warps would read coalesced) made the fused contact kernel 34 % slower on an H200 (docs/benchmarks.md)
+        # rows: a particle's partners contiguous (slot k of all particles contiguous instead, the transposed view,
+        # made the fused contact kernel 34 % slower on an H200; docs/benchmarks.md)
         self.nbr = wp.zeros((ms, cfg.self_collision_neighbors if sc else 1), dtype=wp.int32, device=dev)
         self.nbr_count = wp.zeros(ms, dtype=wp.int32, device=dev)
         self.x_build = wp.zeros(ms, dtype=wp.vec3, device=dev)
@@ -1391,8 +1391,8 @@ class ClothSolver:
         return {"rebuilds": self.rebuilds.numpy(), "overflow": self.overflow.numpy(), "peak": self.peak.numpy()}
 
     def _skin_launches(self, p: wp.array, frozen: wp.array, scale: wp.array, parity: int, rec: dict) -> tuple:
-        """``(check, rebuild)``: the recorded launches of the staleness check, and the steps (callables) that rebuild stale envs'
-        lists from ``p``: the counting sort of their particles into buckets, then the lists."""
+        """``(check, rebuild)``: the recorded launches of the staleness check, and the steps (callables) that rebuild
+        stale envs' lists from ``p``: the counting sort of their particles into buckets, then the lists."""
         n, m, cfg = self.n, self.num_envs * self.n, self.cfg
         reach = (1.0 + cfg.self_collision_skin) * self.thickness
         check = [wp.launch(_skin_check, dim=m, inputs=[p, self.x_build, frozen, n],
