@@ -16,7 +16,7 @@ All envs share one topology; env e owns particles ``[e*N, (e+1)*N)`` of flat arr
 inverse mass, compliance, friction) are arrays of length E. Self-collision walks per-particle neighbour (Verlet)
 lists: every partner within h + skin that the rest-pose filter allows, sorted by id. An env's lists are rebuilt
 once two of its particles may have approached by more than the skin since the last build (the box of their
-displacements has a diagonal longer than the skin; min/max atomics, exact in any order), so no contact within h
+displacements has a diagonal longer than the skin; a block-wide reduction per env), so no contact within h
 is missed and the result does not depend on the skin. Rebuilds counting-sort the particles into a per-env hash of
 cells (key = env · T + bucket): envs never share a bucket, so the cost does not grow with the batch. (``wp.HashGrid``
 wraps cell coordinates modulo its dimensions, which made every env of a batch land in the same buckets.)
@@ -210,39 +210,34 @@ def _block_spread(lo: wp.vec3, hi: wp.vec3):
     )
 
 
-@wp.kernel
+@wp.kernel(module="unique", enable_backward=False)
 def _skin_check(
     p: wp.array(dtype=wp.vec3),
     x_build: wp.array(dtype=wp.vec3),
     frozen: wp.array(dtype=wp.int32),
-    n: int,
-    lo: wp.array(dtype=wp.vec3),
-    hi: wp.array(dtype=wp.vec3),
-):
-    """The box of each env's displacements since its last build, into ``lo``/``hi`` (see _flag_stale)."""
-    i = wp.tid()
-    e = i // n
-    if frozen[e] != 0:
-        return
-    d = p[i] - x_build[i]
-    wp.atomic_min(lo, e, d)
-    wp.atomic_max(hi, e, d)
-
-
-@wp.kernel
-def _skin_flag(
     scale: wp.array(dtype=float),
+    n: int,
     skin: float,
     parity: int,
-    lo: wp.array(dtype=wp.vec3),
-    hi: wp.array(dtype=wp.vec3),
     stale: wp.array2d(dtype=wp.int32),
 ):
-    """Env e's rebuild flag from the box _skin_check gathered, which it empties for the next check."""
-    e = wp.tid()
-    _flag_stale(e, lo[e], hi[e], skin * scale[e], parity, stale)
-    lo[e] = wp.vec3(NO_SPREAD)
-    hi[e] = wp.vec3(-NO_SPREAD)
+    """The split launches' staleness check (see _flag_stale), a thread block per env. (A thread per particle
+    with min/max atomics into a per-env box took 1.05 s of a 256-env step on an H100 where the test on single
+    displacements had taken 0.05 s: every thread of an env hit the same address.)"""
+    e, lane = wp.tid()
+    if frozen[e] != 0:  # the same for the whole block
+        if lane == 0:
+            stale[1 - parity, e] = 0
+        return
+    lo = wp.vec3(NO_SPREAD)
+    hi = wp.vec3(-NO_SPREAD)
+    for li in range(lane, n, wp.block_dim()):
+        d = p[e * n + li] - x_build[e * n + li]
+        lo = wp.min(lo, d)
+        hi = wp.max(hi, d)
+    lo, hi = _block_spread(lo, hi)
+    if lane == 0:
+        _flag_stale(e, lo, hi, skin * scale[e], parity, stale)
 
 
 @wp.kernel
@@ -1376,9 +1371,6 @@ class ClothSolver:
         self.nbr_count = wp.zeros(ms, dtype=wp.int32, device=dev)
         self.x_build = wp.zeros(ms, dtype=wp.vec3, device=dev)
         self.stale = wp.ones((2, num_envs), dtype=wp.int32, device=dev)
-        # each env's box of displacements since its build (the split launches' check; see _flag_stale)
-        self.spread_lo = wp.full(num_envs, wp.vec3(NO_SPREAD), dtype=wp.vec3, device=dev)
-        self.spread_hi = wp.full(num_envs, wp.vec3(-NO_SPREAD), dtype=wp.vec3, device=dev)
         self.contacts = wp.zeros(m, dtype=wp.int32, device=dev)
         # diagnostics over the solver's life, per env (see skin_stats)
         self.rebuilds = wp.zeros(num_envs, dtype=wp.int32, device=dev)
@@ -1391,16 +1383,14 @@ class ClothSolver:
         return {"rebuilds": self.rebuilds.numpy(), "overflow": self.overflow.numpy(), "peak": self.peak.numpy()}
 
     def _skin_launches(self, p: wp.array, frozen: wp.array, scale: wp.array, parity: int, rec: dict) -> tuple:
-        """``(check, rebuild)``: the recorded launches of the staleness check, and the steps (callables) that rebuild
+        """``(check, rebuild)``: the recorded staleness check, and the steps (callables) that rebuild
         stale envs' lists from ``p``: the counting sort of their particles into buckets, then the lists."""
         n, m, cfg = self.n, self.num_envs * self.n, self.cfg
         reach = (1.0 + cfg.self_collision_skin) * self.thickness
-        check = [wp.launch(_skin_check, dim=m, inputs=[p, self.x_build, frozen, n],
-                           outputs=[self.spread_lo, self.spread_hi], **rec),
-                 wp.launch(_skin_flag, dim=self.num_envs, inputs=[scale, self.skin, parity],
-                           outputs=[self.spread_lo, self.spread_hi, self.stale], **rec)]
+        threads = self.block_threads
+        check = wp.launch(_skin_check, dim=(self.num_envs, threads), block_dim=threads,
+                          inputs=[p, self.x_build, frozen, scale, n, self.skin, parity], outputs=[self.stale], **rec)
         if self.mode == "fused":
-            threads = self.block_threads
             sort = [wp.launch(self._grid, dim=(self.num_envs, threads), block_dim=threads,
                               inputs=[p, self.stale, parity, scale, 1.0 / reach, n, self.table],
                               outputs=[self.grid_cell, self.grid_key, self.grid_slot, self.grid_count,
@@ -1425,8 +1415,7 @@ class ClothSolver:
         """Rebuild stale envs' lists; ``checked``: the staleness flags were already set (by the fused solve)."""
         check, rebuild = cmds
         if not checked:
-            for run in check:
-                run.launch()
+            check.launch()
         # On the CPU kernels run synchronously, so reading the flags costs nothing and skips the rebuild launches
         # (each costs a few us even when every thread exits at once). GPUs never wait: stale envs rebuild on the
         # device and the others' threads return early.

@@ -471,8 +471,7 @@ def test_neighbour_lists_find_every_contact_the_brute_force_finds():
 
     def stale_after_check(p, parity):
         solver.p.assign(p)
-        for launch in skin[parity][0]:  # the check alone
-            launch.launch()
+        skin[parity][0].launch()  # the check alone
         return int(solver.stale.numpy()[parity, 0])
 
     # Every particle moves at random within a box of diagonal 0.95 skin, and all together 2 skins along x (a
