@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import json
 import importlib.util
+import json
 import multiprocessing
 import os
 import subprocess
