@@ -5,7 +5,7 @@
 #
 #   ENVS="256 1024" bash tools/gpu/solver.sh   (default: ENVS=1024)
 #   VARIANTS="resident-256 fused-256" bash tools/gpu/solver.sh   (a subset, in this order, when time is short)
-#   VARIANTS="fused-256:self_collision_skin=1.5,self_collision_layout=rows" ...   (extra --cloth overrides)
+#   VARIANTS="fused-256:self_collision_skin=1.5,self_collision_neighbors=64" ...   (extra --cloth overrides)
 set -uo pipefail
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/solver}; mkdir -p "$OUT"
