@@ -180,34 +180,21 @@ NO_SPREAD = 1.0e30  # an empty displacement box: lo = +NO_SPREAD, hi = -NO_SPREA
 
 
 @wp.func
-def _flag_stale(e: int, lo: wp.vec3, hi: wp.vec3, skin: float, parity: int, stale: wp.array2d(dtype=wp.int32)):
-    """Flag env e for a neighbour-list rebuild once the box of its particles' displacements since the last build
-    (componentwise ``lo``..``hi``) has a diagonal longer than the skin. Two particles then may have approached by
-    more than the skin; before that, a pair farther apart than h + skin at the build is still at least h apart
-    (no contact). A displacement common to all particles (cloth carried by the gripper) does not count, where a
-    per-particle test (|d| > skin / 2) would rebuild after half the skin.
-
-    ``stale`` has two rows used on alternate checks: this check sets row ``parity`` and clears the other one for
-    the next check, so no separate clearing launch (and no host sync) is needed.
-    """
-    stale[1 - parity, e] = 0
-    d = hi - lo
-    if d[0] >= 0.0 and wp.length(d) > skin:  # (d[0] < 0: no particle was checked)
-        stale[parity, e] = 1
-
-
-@wp.func
 def _block_max(x: float):
     return wp.tile_extract(wp.tile_max(wp.tile(x)), 0)
 
 
 @wp.func
-def _block_spread(lo: wp.vec3, hi: wp.vec3):
-    """The (lo, hi) box over a thread block's per-thread boxes (every thread of the block must call it)."""
-    return (
-        -wp.vec3(_block_max(-lo[0]), _block_max(-lo[1]), _block_max(-lo[2])),
-        wp.vec3(_block_max(hi[0]), _block_max(hi[1]), _block_max(hi[2])),
-    )
+def _block_outgrew(lo: wp.vec3, hi: wp.vec3, skin: float):
+    """Whether an env's lists are stale, from each thread's box (componentwise ``lo``..``hi``) of the
+    displacements of its particles since the last build; every thread of the block must call it, and every
+    thread gets the answer. Stale once the box over the whole block has a diagonal longer than the skin: two
+    particles then may have approached by more than the skin, and before that a pair farther apart than h + skin
+    at the build is still at least h apart (no contact). A displacement common to all particles (cloth carried by
+    the gripper) does not count, where a per-particle test (|d| > skin / 2) would rebuild after half the skin."""
+    d = wp.vec3(_block_max(hi[0]) + _block_max(-lo[0]), _block_max(hi[1]) + _block_max(-lo[1]),
+                _block_max(hi[2]) + _block_max(-lo[2]))
+    return wp.length(d) > skin
 
 
 @wp.kernel(module="unique", enable_backward=False)
@@ -221,13 +208,17 @@ def _skin_check(
     parity: int,
     stale: wp.array2d(dtype=wp.int32),
 ):
-    """The split launches' staleness check (see _flag_stale), a thread block per env. (A thread per particle
+    """The split launches' staleness check (_block_outgrew), a thread block per env. (A thread per particle
     with min/max atomics into a per-env box took 1.05 s of a 256-env step on an H100 where the test on single
-    displacements had taken 0.05 s: every thread of an env hit the same address.)"""
+    displacements had taken 0.05 s: every thread of an env hit the same address.)
+
+    ``stale`` has two rows used on alternate checks: a check sets row ``parity`` and clears the other one for the
+    next check, so no separate clearing launch (and no host sync) is needed.
+    """
     e, lane = wp.tid()
+    if lane == 0:
+        stale[1 - parity, e] = 0
     if frozen[e] != 0:  # the same for the whole block
-        if lane == 0:
-            stale[1 - parity, e] = 0
         return
     lo = wp.vec3(NO_SPREAD)
     hi = wp.vec3(-NO_SPREAD)
@@ -235,9 +226,9 @@ def _skin_check(
         d = p[e * n + li] - x_build[e * n + li]
         lo = wp.min(lo, d)
         hi = wp.max(hi, d)
-    lo, hi = _block_spread(lo, hi)
-    if lane == 0:
-        _flag_stale(e, lo, hi, skin * scale[e], parity, stale)
+    outgrew = _block_outgrew(lo, hi, skin * scale[e])
+    if lane == 0 and outgrew:
+        stale[parity, e] = 1
 
 
 @wp.kernel
@@ -772,7 +763,7 @@ def _solve_kernel(cap: int):
         bd = wp.block_dim()
         base = e * n
         if check != 0 and lane == 0:
-            stale[1 - parity, e] = 0  # see _flag_stale (frozen envs return below)
+            stale[1 - parity, e] = 0  # see _skin_check
         if frozen[e] != 0:  # the same for the whole block, so no thread misses a barrier below
             for li in range(lane, n, bd):
                 p[base + li] = x[base + li]
@@ -793,12 +784,13 @@ def _solve_kernel(cap: int):
                 pi = _tethered(pi, q[la], float(geodesic[la, li]) * s_e)
             p[i] = pi
             if check != 0:
-                lo = wp.min(lo, pi - x_build[i])
-                hi = wp.max(hi, pi - x_build[i])
+                d = pi - x_build[i]
+                lo = wp.min(lo, d)
+                hi = wp.max(hi, d)
         if check != 0:  # the same for the whole block
-            lo, hi = _block_spread(lo, hi)
-            if lane == 0:
-                _flag_stale(e, lo, hi, skin * s_e, parity, stale)
+            outgrew = _block_outgrew(lo, hi, skin * s_e)
+            if lane == 0 and outgrew:
+                stale[parity, e] = 1
 
     return solve
 
@@ -1113,13 +1105,13 @@ def _resident_kernel(cap: int, chunk: int, threads: int):
                 if pulled:
                     pi = _tethered(pi, pa, float(geodesic[la, li]) * s_e)
                 if grid_now != 0:  # (x_build is a stub without lists)
-                    lo = wp.min(lo, pi - x_build[i])
-                    hi = wp.max(hi, pi - x_build[i])
+                    d = pi - x_build[i]
+                    lo = wp.min(lo, d)
+                    hi = wp.max(hi, d)
                 wp.tile_scatter_masked(ps, li, pi, pulled and on)
             stale = int(0)
             if grid_now != 0:  # the same for the whole block, as are the branches on ``stale`` below
-                lo, hi = _block_spread(lo, hi)
-                if wp.length(hi - lo) > skin * s_e or (s == 0 and force != 0):  # see _flag_stale
+                if _block_outgrew(lo, hi, skin * s_e) or (s == 0 and force != 0):
                     stale = 1
             if stale != 0:
                 sort_env(e, lane, ps, base, scale, inv_cell, n, table, sync, cell, key, slot, count, start, items)
