@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -69,7 +70,8 @@ def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int
             "iterations": cem.iterations, "horizon": cem.horizon, "unroll": cem.unroll, "observed_steps": observed,
             "compile_s": round(compile_s, 2), "step_ms_median": round(step_ms, 2),
             "ms_per_action": round(step_ms / envs, 2), "repeats": repeats, "device": _device(),
-            "compute_dtype": cfg.model.compute_dtype}
+            "compute_dtype": cfg.model.compute_dtype, "activation_dtype": cfg.model.activation_dtype,
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
 def bench_live(agent_names, episodes_n: int, steps: int, cem: CEMConfig, resolution: int) -> list[dict]:

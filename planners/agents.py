@@ -65,8 +65,8 @@ class MPCAgent:
     """CEM-MPC through a world model loaded from a checkpoint alone; keeps the latent history across steps."""
 
     def __init__(self, name: str, checkpoint, cem_cfg: CEMConfig, image_size: int, window: int,
-                 compute_dtype: str = "checkpoint"):
-        model, cfg, step = load_planner_model(checkpoint, image_size, compute_dtype)
+                 precision: dict | None = None):
+        model, cfg, step = load_planner_model(checkpoint, image_size, precision)
         self._setup(name, model, cfg, cem_cfg, window)
         self.checkpoint, self.step = str(checkpoint), step
 
@@ -82,6 +82,7 @@ class MPCAgent:
         self.name = name
         self.kind = cfg.model.kind
         self.compute_dtype = cfg.model.compute_dtype
+        self.activation_dtype = cfg.model.activation_dtype
         self.planner = WorldModelPlanner(model, cfg, cem_cfg, window)
         self.history = History(window)
         self.cem_cfg = cem_cfg
@@ -130,12 +131,12 @@ def check_spec(spec: str) -> str:
     return spec
 
 
-def make_agent(spec: str, env, cem_cfg: CEMConfig, window: int, compute_dtype: str = "checkpoint") -> Agent:
+def make_agent(spec: str, env, cem_cfg: CEMConfig, window: int, precision: dict | None = None) -> Agent:
     """``random`` | ``random_on_mask`` | ``oracle`` | ``NAME=CHECKPOINT`` (an RSSM or TSSM run directory);
-    ``compute_dtype`` is the MPC agents' planning precision ("checkpoint": the model's own)."""
+    ``precision`` overrides the MPC agents' ``compute_dtype`` / ``activation_dtype`` (EvalConfig.precision)."""
     name = check_spec(spec)
     if "=" in spec:
-        return MPCAgent(name, spec.split("=", 1)[1], cem_cfg, env.cfg.image_size, window, compute_dtype)
+        return MPCAgent(name, spec.split("=", 1)[1], cem_cfg, env.cfg.image_size, window, precision)
     if spec == "oracle":
         return OracleAgent(env)
     return ScriptedAgent(spec, env, SCRIPTED[spec])

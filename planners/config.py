@@ -53,6 +53,9 @@ class EvalConfig:
     # Precision the MPC agents plan in; "checkpoint" = the model's own compute_dtype. bfloat16 halves CPU planning
     # time (docs/planners.md).
     compute_dtype: Literal["checkpoint", "float32", "bfloat16"] = "checkpoint"
+    # What their dense layers hand on (model.activation_dtype; "checkpoint": the model's own). bfloat16, with
+    # compute_dtype bfloat16, is a GPU setting: the TSSM CEM 6 % faster on an H200 (docs/planners.md).
+    activation_dtype: Literal["checkpoint", "float32", "bfloat16"] = "checkpoint"
     video: VideoConfig = VideoConfig()  # which episodes are rendered as videos, and how
 
     def __post_init__(self):
@@ -62,6 +65,11 @@ class EvalConfig:
         check(len(set(names)) == len(names), "sets", f"names must be unique, got {names}")
         check(list(self.tiers) == sorted(self.tiers), "tiers", "boundaries must be increasing")
         check(all(isinstance(k, str) for k in self.sim), "sim", "keys must be strings")
+
+    @property
+    def precision(self) -> dict[str, str]:
+        """The model-config overrides the MPC agents plan with (none for "checkpoint")."""
+        return {k: v for k in ("compute_dtype", "activation_dtype") if (v := getattr(self, k)) != "checkpoint"}
 
 
 TIER_NAMES = ("hard", "medium", "easy")

@@ -83,6 +83,8 @@ def record_producer(cfg: EvalConfig, agent, **source) -> dict:
     if isinstance(agent, MPCAgent):
         out.update(checkpoint=str(Path(agent.checkpoint).absolute()), checkpoint_step=agent.step,
                    cem=to_dict(cfg.cem), compute_dtype=agent.compute_dtype)
+        if agent.activation_dtype != "float32":  # named only when set, so older records stay reusable
+            out["activation_dtype"] = agent.activation_dtype
     return out
 
 
@@ -128,7 +130,7 @@ def evaluate(cfg: EvalConfig, agents: list[str], out, progress: bool = True, vid
         state0 = None
         results[s.name], curves[s.name], recs = {}, {}, {}
         for spec, name in zip(agents, names):
-            agent = make_agent(spec, env, cfg.cem, window, cfg.compute_dtype)
+            agent = make_agent(spec, env, cfg.cem, window, cfg.precision)
             made_by = record_producer(cfg, agent, evalset=evalset["fingerprint"])
             path = out / "records" / s.name / f"{name}.npz"
             rec = reusable_record(path, made_by)

@@ -35,14 +35,14 @@ class Plan:
     predicted_reward: np.ndarray  # (E,) predicted reward of the first step of the plan
 
 
-def load_planner_model(path, image_size: int, compute_dtype: str = "checkpoint"):
-    """(model, config, step) of a checkpoint, checked against the env's observation size; ``compute_dtype``
-    other than "checkpoint" replaces the model's ``compute_dtype`` (the parameters are float32 either way)."""
+def load_planner_model(path, image_size: int, precision: dict | None = None):
+    """(model, config, step) of a checkpoint, checked against the env's observation size; ``precision``
+    (``compute_dtype``, ``activation_dtype``) replaces the model's (the parameters are float32 either way)."""
     path = Path(path)
     if not path.exists():
         raise PlannerError(f"checkpoint {path} does not exist")
     try:
-        model, cfg, step = load_model(path, compute_dtype=None if compute_dtype == "checkpoint" else compute_dtype)
+        model, cfg, step = load_model(path, **(precision or {}))
     except CheckpointError as e:
         raise PlannerError(str(e)) from None
     if cfg.model.image.size != image_size:

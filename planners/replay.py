@@ -82,7 +82,7 @@ def replay_evaluate(cfg: EvalConfig, agents: list[str], dataset, out, split: str
     after = {}
     for spec, name in zip(agents, names):
         def build(part, env):
-            return make_agent(spec, env, cfg.cem, part["action"].shape[1] + 1, cfg.compute_dtype)
+            return make_agent(spec, env, cfg.cem, part["action"].shape[1] + 1, cfg.precision)
 
         first = build(groups[0][1], groups[0][2])  # the producer's agent; the other garments' only when run
         made_by = record_producer(cfg, first, **source)

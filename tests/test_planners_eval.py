@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from clothwm.config import ConfigError
 from planners import cli
 from planners.agents import make_agent
 from planners.cem import CEMConfig, on_mask
@@ -104,14 +105,20 @@ def test_mpc_agent_can_plan_in_bfloat16_from_a_float32_checkpoint(runs, kind):
     env = simcloth.make_env("towel", num_envs=2, garment_params={"resolution": 8})
     obs = observation(env.reset(jax.random.key(0)))
     acts = {}
-    for dtype in ("checkpoint", "bfloat16"):
-        agent = make_agent(f"m={runs / kind}", env, SMALL_CEM, 7, dtype)
-        assert agent.compute_dtype == ("float32" if dtype == "checkpoint" else "bfloat16")
+    for dtypes in (("checkpoint", "checkpoint"), ("bfloat16", "checkpoint"), ("bfloat16", "bfloat16")):
+        cfg = eval_config(TINY, [f"compute_dtype={dtypes[0]}", f"activation_dtype={dtypes[1]}"])
+        agent = make_agent(f"m={runs / kind}", env, SMALL_CEM, 7, cfg.precision)
+        assert (agent.compute_dtype, agent.activation_dtype) == tuple(
+            "float32" if d == "checkpoint" else d for d in dtypes)
         agent.reset(obs)
-        acts[dtype] = agent.act(obs, jax.random.key(1))[0]
-    assert np.all(np.isfinite(acts["bfloat16"])) and acts["bfloat16"].shape == (2, 4)
-    # same parameters, same keys: the low-precision plan stays near the float32 one
-    assert np.abs(acts["bfloat16"] - acts["checkpoint"]).max() < 0.5
+        acts[dtypes] = agent.act(obs, jax.random.key(1))[0]
+    ref = acts[("checkpoint", "checkpoint")]
+    for dtypes, a in acts.items():
+        assert np.all(np.isfinite(a)) and a.shape == (2, 4)
+        # same parameters, same keys: the low-precision plans stay near the float32 one
+        assert np.abs(a - ref).max() < 0.5, dtypes
+    with pytest.raises(ConfigError, match="activation_dtype"):  # bfloat16 activations need bfloat16 compute
+        make_agent(f"m={runs / kind}", env, SMALL_CEM, 7, {"activation_dtype": "bfloat16"})
 
 
 def test_tiny_live_eval_end_to_end(runs, tmp_path):
@@ -288,3 +295,20 @@ def test_replay_needs_particles(tmp_path):
                       "--episodes", "1", "--set", "episode_steps=1"]) == 0
     with pytest.raises(ValueError, match="store_particles"):
         load_replay_data(out, "train", None)
+
+
+def test_plan_precision_tool(particle_dataset, runs, capsys, monkeypatch):
+    """tools/plan_precision.py: float32 planning reproduces the float32 reference exactly; the bfloat16 rows run on
+    the same states."""
+    import runpy
+
+    monkeypatch.setattr("sys.argv", ["plan_precision.py", str(runs / "tssm"), str(particle_dataset), "--split",
+                                     "all", "--episodes", "2", "--steps", "2", "--population", "32",
+                                     "--iterations", "2"])
+    runpy.run_path(str(ROOT / "tools" / "plan_precision.py"), run_name="__main__")
+    rows = {r["precision"]: r for r in map(json.loads, capsys.readouterr().out.splitlines())}
+    assert list(rows) == ["float32", "bfloat16", "bfloat16-activations"]
+    assert all(r["states"] == 4 and np.isfinite(r["float32_reward_of_choice"]) for r in rows.values())
+    assert rows["float32"]["distance_to_float32_choice_median"] == 0.0
+    assert rows["float32"]["reward_shortfall_median"] == 0.0
+    assert rows["bfloat16-activations"]["activation_dtype"] == "bfloat16"

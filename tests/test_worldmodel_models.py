@@ -106,6 +106,7 @@ def test_info_cli_prints_table(capsys):
     ("model.tssm.stoch=beta", "model.tssm.stoch"),
     ("optim.name=adam", "optim.weight_decay"),
     ("loss.overshooting_distance=2", "loss.overshooting_distance"),
+    ("model.activation_dtype=bfloat16", "model.activation_dtype"),  # without compute_dtype bfloat16
 ])
 def test_bad_config_names_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace("[", r"\[")):
@@ -251,25 +252,31 @@ def test_image_config_channels():
 
 
 @pytest.mark.parametrize("name", ["tssm-tiny", "rssm-tiny"])
-def test_bfloat16_compute_keeps_parameters_and_stays_close(name):
-    """Same parameters (a float32 checkpoint loads either way); bf16 outputs near float32 ones, float32 out."""
+@pytest.mark.parametrize("activations", ["float32", "bfloat16"])
+def test_bfloat16_compute_keeps_parameters_and_stays_close(name, activations):
+    """Same parameters (a float32 checkpoint loads either way); bf16 outputs near float32 ones; images, rewards and
+    distributions float32 out. With bfloat16 activations the TSSM's deterministic state is bfloat16 too."""
     f32 = build_model(load_config(CONFIGS / f"{name}.yaml").model, 0)
-    b16 = build_model(load_config(CONFIGS / f"{name}.yaml", ["model.compute_dtype=bfloat16"]).model, 0)
+    b16 = build_model(load_config(CONFIGS / f"{name}.yaml", [
+        "model.compute_dtype=bfloat16", f"model.activation_dtype={activations}"]).model, 0)
     leaves = lambda m: jax.tree.leaves(nnx.state(m, nnx.Param))  # noqa: E731
     assert all(a.dtype == jnp.float32 and np.array_equal(a, b) for a, b in zip(leaves(f32), leaves(b16)))
     images, actions, is_first = _inputs()
 
-    def run(model):  # posterior and reconstruction, one jitted program
+    def run(model):  # posterior, reconstruction and imagined rewards, one jitted program
         def f(images, actions, is_first):
-            post = model.infer(images, actions, is_first)[0]
-            return post, model.decode(post)
+            post, ctx = model.observe(images, actions, is_first)
+            return post, model.decode(post), model.reward(model.imagine(ctx, actions[:, :3]))
         return jax.jit(f)(images, actions, is_first)
 
-    (post32, rec32), (post16, rec16) = run(f32), run(b16)
-    assert rec16.dtype == jnp.float32 and post16["deter"].dtype == jnp.float32
+    (post32, rec32, rew32), (post16, rec16, rew16) = run(f32), run(b16)
+    deter = jnp.bfloat16 if activations == "bfloat16" and name.startswith("tssm") else jnp.float32
+    assert post16["deter"].dtype == deter
+    assert rec16.dtype == rew16.dtype == post16["mean"].dtype == jnp.float32
     assert not np.array_equal(rec32, rec16)  # the bf16 path really ran
     _close(rec32, rec16, tol=0.05)
-    _close(post32["deter"], post16["deter"], tol=0.05)
+    _close(post32["deter"], np.asarray(post16["deter"], np.float32), tol=0.05)
+    _close(rew32, rew16, tol=0.05)
 
 
 def test_rssm_scan_unroll_gives_the_same_states():

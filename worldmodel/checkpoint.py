@@ -95,13 +95,14 @@ def read_config(path, step: int | None = None) -> WorldModelConfig:
     return config_from_dict(raw)
 
 
-def load_model(path, step: int | None = None, compute_dtype: str | None = None):
+def load_model(path, step: int | None = None, **precision):
     """(model, config, step) rebuilt from a checkpoint directory alone (config read from the checkpoint);
-    ``compute_dtype`` overrides the saved ``model.compute_dtype`` (parameters are float32 either way)."""
+    ``precision`` (``compute_dtype``, ``activation_dtype``) overrides the saved model config's (parameters are
+    float32 either way)."""
     mgr, step = _open(path, step)
     cfg = read_config(path, step)
-    if compute_dtype is not None:
-        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, compute_dtype=compute_dtype))
+    if precision:
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **precision))
     model = abstract_model(cfg.model)
     graphdef, params = nnx.split(model, nnx.Param)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, params)

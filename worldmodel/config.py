@@ -179,8 +179,15 @@ class ModelConfig:
     # distributions and losses stay float32, so checkpoints are the same either way. bfloat16 halves the memory
     # traffic of the image stacks.
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    # What dense layers hand to the next layer -- MLP hidden layers and the TSSM's residual stream, attention values
+    # and key/value caches; heads' outputs (distributions, rewards, images), states' stochastic parts and losses stay
+    # float32. bfloat16 (needs compute_dtype bfloat16) halves the memory traffic between layers: a GPU setting for
+    # planning (docs/planners.md); on XLA's CPU backend bfloat16-output dots run slower than float32-output ones.
+    activation_dtype: Literal["float32", "bfloat16"] = "float32"
 
     def __post_init__(self):
+        check(self.activation_dtype == "float32" or self.compute_dtype == "bfloat16", "activation_dtype",
+              "bfloat16 activations need compute_dtype: bfloat16 (float32 matmuls would round their outputs)")
         for key, value in _DEFAULTS[self.kind].items():
             if getattr(self, key) is None:
                 object.__setattr__(self, key, value)

@@ -66,19 +66,24 @@ def lecun_normal(key, shape, dtype=jnp.float32):
     return jnp.asarray(x * std, dtype)
 
 
-def linear(in_dim: int, out_dim: int, *, dtype=jnp.float32, rngs: nnx.Rngs, **kw) -> nnx.Linear:
-    """A dense layer whose matmul takes ``dtype`` inputs and accumulates and returns float32. Why float32 out: on
-    XLA's CPU backend a bfloat16 x bfloat16 -> float32 dot runs 3-6x faster than a float32 one (AMX through
-    oneDNN on this project's Xeon) while a bfloat16 -> bfloat16 one runs 3x slower (docs/worldmodel.md)."""
+def linear(in_dim: int, out_dim: int, *, dtype=jnp.float32, out_dtype=jnp.float32, rngs: nnx.Rngs,
+           **kw) -> nnx.Linear:
+    """A dense layer whose matmul takes ``dtype`` inputs, accumulates in float32 and returns ``out_dtype``. Why
+    float32 out by default: on XLA's CPU backend a bfloat16 x bfloat16 -> float32 dot runs 3-6x faster than a
+    float32 one (AMX through oneDNN on this project's Xeon) while a bfloat16 -> bfloat16 one runs 3x slower
+    (docs/worldmodel.md); GPUs accumulate in float32 either way (``model.activation_dtype``)."""
     kw.setdefault("kernel_init", lecun_normal)
-    return nnx.Linear(in_dim, out_dim, dtype=dtype, preferred_element_type=jnp.float32, rngs=rngs, **kw)
+    return nnx.Linear(in_dim, out_dim, dtype=dtype, preferred_element_type=out_dtype, rngs=rngs, **kw)
 
 
 class MLP(nnx.Module):
-    """Dense layers ``dims[0] -> ... -> dims[-1]`` with an activation between (none after the last)."""
+    """Dense layers ``dims[0] -> ... -> dims[-1]`` with an activation between (none after the last). Hidden layers
+    return ``act_dtype``, the last float32 (distributions and rewards are float32)."""
 
-    def __init__(self, dims, act: str, *, dtype=jnp.float32, rngs: nnx.Rngs):
-        self.layers = nnx.List([linear(a, b, dtype=dtype, rngs=rngs) for a, b in zip(dims[:-1], dims[1:])])
+    def __init__(self, dims, act: str, *, dtype=jnp.float32, act_dtype=jnp.float32, rngs: nnx.Rngs):
+        n = len(dims) - 1
+        self.layers = nnx.List([linear(a, b, dtype=dtype, out_dtype=act_dtype if i < n - 1 else jnp.float32,
+                                       rngs=rngs) for i, (a, b) in enumerate(zip(dims[:-1], dims[1:]))])
         self.act = act
 
     def __call__(self, x):

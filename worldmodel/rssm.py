@@ -33,7 +33,8 @@ class RSSM(WorldModel):
         self.post_out = linear(r.hidden, 2 * r.stoch, dtype=dtype, rngs=rngs)
         self.decoder = ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, dtype=dtype, rngs=rngs)
         rw = cfg.reward
-        self.reward_head = MLP([cfg.feature_dim] + [rw.units] * rw.layers + [1], rw.act, dtype=dtype, rngs=rngs)
+        self.reward_head = MLP([cfg.feature_dim] + [rw.units] * rw.layers + [1], rw.act, dtype=dtype,
+                               act_dtype=jnp.dtype(cfg.activation_dtype), rngs=rngs)
 
     def param_groups(self):
         return {

@@ -14,6 +14,7 @@ only when a dropout key is given (training).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -40,33 +41,33 @@ def sinusoid(pos, dim: int):
 class Block(nnx.Module):
     """Pre-LN layer: x + Attn(LN(x)); x + FFN(LN(x)). Projections q, k, v, out have no bias.
 
-    The residual stream, LayerNorms and attention scores are float32; the projections compute in ``dtype``.
+    The projections compute in ``dtype``; the residual stream, projections' outputs and attention values are
+    ``act_dtype``; LayerNorm statistics and attention scores are float32 either way.
     """
 
-    def __init__(self, cfg: TSSMConfig, *, dtype=jnp.float32, rngs: nnx.Rngs):
+    def __init__(self, cfg: TSSMConfig, *, dtype=jnp.float32, act_dtype=jnp.float32, rngs: nnx.Rngs):
         d, w = cfg.d_model, cfg.heads * cfg.head_dim
         self.cfg = cfg
-        self.ln_attn = nnx.LayerNorm(d, rngs=rngs)
-        self.q = linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
-        self.k = linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
-        self.v = linear(d, w, use_bias=False, dtype=dtype, rngs=rngs)
-        self.out = linear(w, d, use_bias=False, dtype=dtype, rngs=rngs)
-        self.ln_ffn = nnx.LayerNorm(d, rngs=rngs)
-        self.ffn_in = linear(d, cfg.ffn, dtype=dtype, rngs=rngs)
-        self.ffn_out = linear(cfg.ffn, d, dtype=dtype, rngs=rngs)
+        lin = functools.partial(linear, dtype=dtype, out_dtype=act_dtype, rngs=rngs)
+        self.ln_attn = nnx.LayerNorm(d, dtype=act_dtype, rngs=rngs)
+        self.q = lin(d, w, use_bias=False)
+        self.k = lin(d, w, use_bias=False)
+        self.v = lin(d, w, use_bias=False)
+        self.out = lin(w, d, use_bias=False)
+        self.ln_ffn = nnx.LayerNorm(d, dtype=act_dtype, rngs=rngs)
+        self.ffn_in = lin(d, cfg.ffn)
+        self.ffn_out = lin(cfg.ffn, d)
 
     def qkv(self, x):
         xn = self.ln_attn(x)
         shape = x.shape[:-1] + (self.cfg.heads, self.cfg.head_dim)
-        proj = lambda lin: lin(xn).astype(jnp.float32).reshape(shape)  # noqa: E731
-        return proj(self.q), proj(self.k), proj(self.v)
+        return tuple(lin(xn).reshape(shape) for lin in (self.q, self.k, self.v))
 
     def finish(self, x, attn, keys):
         """Residual updates after attention values ``attn`` (..., heads, head_dim) were computed."""
         k1, k2 = (None, None) if keys is None else keys
-        y = self.out(attn.reshape(attn.shape[:-2] + (-1,))).astype(jnp.float32)
-        x = x + dropout(y, self.cfg.dropout, k1)
-        y = self.ffn_out(jax.nn.relu(self.ffn_in(self.ln_ffn(x)))).astype(jnp.float32)
+        x = x + dropout(self.out(attn.reshape(attn.shape[:-2] + (-1,))), self.cfg.dropout, k1)
+        y = self.ffn_out(jax.nn.relu(self.ffn_in(self.ln_ffn(x))))
         return x + dropout(y, self.cfg.dropout, k2)
 
 
@@ -76,16 +77,17 @@ class TSSM(WorldModel):
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
         t = cfg.tssm
         self.cfg = cfg
-        dtype = jnp.dtype(cfg.compute_dtype)
+        dtype, act = jnp.dtype(cfg.compute_dtype), jnp.dtype(cfg.activation_dtype)
         self.encoder = ConvEncoder(cfg.image.in_channels, cfg.encoder, dtype=dtype, rngs=rngs)
         stat_dim = 2 * t.stoch_size if t.stoch == "gaussian" else t.stoch_flat
-        self.post_net = MLP([cfg.embed_dim, t.hidden, stat_dim], "elu", dtype=dtype, rngs=rngs)
-        self.token_net = linear(t.stoch_flat + ACTION_DIM, t.d_model, dtype=dtype, rngs=rngs)
-        self.blocks = nnx.List([Block(t, dtype=dtype, rngs=rngs) for _ in range(t.layers)])
-        self.prior_net = MLP([t.d_model, t.hidden, stat_dim], "elu", dtype=dtype, rngs=rngs)
+        mlp = functools.partial(MLP, dtype=dtype, act_dtype=act, rngs=rngs)
+        self.post_net = mlp([cfg.embed_dim, t.hidden, stat_dim], "elu")
+        self.token_net = linear(t.stoch_flat + ACTION_DIM, t.d_model, dtype=dtype, out_dtype=act, rngs=rngs)
+        self.blocks = nnx.List([Block(t, dtype=dtype, act_dtype=act, rngs=rngs) for _ in range(t.layers)])
+        self.prior_net = mlp([t.d_model, t.hidden, stat_dim], "elu")
         self.decoder = ConvDecoder(cfg.feature_dim, cfg.image.out_channels, cfg.decoder, dtype=dtype, rngs=rngs)
         rw = cfg.reward
-        self.reward_head = MLP([cfg.feature_dim] + [rw.units] * rw.layers + [1], rw.act, dtype=dtype, rngs=rngs)
+        self.reward_head = mlp([cfg.feature_dim] + [rw.units] * rw.layers + [1], rw.act)
 
     def param_groups(self):
         groups = {"encoder": [self.encoder]}
@@ -117,7 +119,7 @@ class TSSM(WorldModel):
 
     def _token(self, z_prev, a, pos):
         x = jax.nn.elu(self.token_net(jnp.concatenate([z_prev, a], -1)))
-        return x + sinusoid(pos, self.cfg.tssm.d_model)
+        return x + sinusoid(pos, self.cfg.tssm.d_model).astype(x.dtype)
 
     def _layer_keys(self, key):
         if key is None:
@@ -134,10 +136,11 @@ class TSSM(WorldModel):
         ks, vs = [], []
         for blk, lk in zip(self.blocks, layer_keys):
             q, k, v = blk.qkv(x)
-            scores = jnp.einsum("bqhd,bkhd->bhqk", q, k) * scale
+            scores = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) * scale
             scores = jnp.where(mask[:, None], scores, -1e30)
             probs = dropout(jax.nn.softmax(scores, -1), t.attn_dropout, None if lk is None else lk[2])
-            attn = jnp.einsum("bhqk,bkhd->bqhd", probs, v)
+            attn = jnp.einsum("bhqk,bkhd->bqhd", probs.astype(v.dtype), v, preferred_element_type=jnp.float32)
+            attn = attn.astype(v.dtype)
             x = blk.finish(x, attn, None if lk is None else lk[:2])
             ks.append(k)
             vs.append(v)
@@ -193,20 +196,21 @@ class TSSM(WorldModel):
 
         def attend(li, q, kn, vn, ok):
             """Attention of q (B, H, Dh) over the context and the imagined keys kn (B, n, H, Dh) where ok (n,)."""
+            ein = functools.partial(jnp.einsum, preferred_element_type=jnp.float32)
             if shared:
-                s_ctx = jnp.einsum("bhd,thd->bht", q, ck[0, li])
+                s_ctx = ein("bhd,thd->bht", q, ck[0, li])
             else:
-                s_ctx = jnp.einsum("bhd,bthd->bht", q, ck[:, li])
-            s_new = jnp.einsum("bhd,bthd->bht", q, kn)
+                s_ctx = ein("bhd,bthd->bht", q, ck[:, li])
+            s_new = ein("bhd,bthd->bht", q, kn)
             scores = jnp.concatenate([jnp.where(m_ctx, s_ctx, -1e30),
                                       jnp.where(ok[None, None], s_new, -1e30)], -1) * scale
-            probs = jax.nn.softmax(scores, -1)
+            probs = jax.nn.softmax(scores, -1).astype(vn.dtype)
             p_ctx, p_new = probs[..., : ck.shape[2]], probs[..., ck.shape[2]:]
             if shared:
-                attn = jnp.einsum("bht,thd->bhd", p_ctx, cv[0, li])
+                attn = ein("bht,thd->bhd", p_ctx, cv[0, li])
             else:
-                attn = jnp.einsum("bht,bthd->bhd", p_ctx, cv[:, li])
-            return attn + jnp.einsum("bht,bthd->bhd", p_new, vn)
+                attn = ein("bht,bthd->bhd", p_ctx, cv[:, li])
+            return (attn + ein("bht,bthd->bhd", p_new, vn)).astype(vn.dtype)
 
         def step(z, a, eps, i, store):
             """One imagined step; ``store(li, k, v)`` adds the step's key/value to layer li's cache and returns
@@ -248,7 +252,7 @@ class TSSM(WorldModel):
             z, o = step(z, a, e, i, write)
             return (z, tuple(nk), tuple(nv)), o
 
-        buf = tuple(jnp.zeros((B, K, t.heads, t.head_dim)) for _ in self.blocks)
+        buf = tuple(jnp.zeros((B, K, t.heads, t.head_dim), ck.dtype) for _ in self.blocks)
         _, states = jax.lax.scan(body, (z0, buf, buf), (jnp.swapaxes(actions, 0, 1), eps, slots))
         return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), states)
 
