@@ -54,7 +54,7 @@ def _readme_commands():
 def test_readme_commands_are_what_ci_runs():
     cmds = _readme_commands()
     assert "clothwm quickstart" in cmds["install"] and 'pip install -e ".[test]"' in cmds["install"]
-    assert cmds["test"].endswith("pytest")
+    assert cmds["test"].split("&&")[-1].split()[0] == "pytest"
     # .ci/run extracts exactly these lines (the same awk program it uses)
     for tag, want in cmds.items():
         got = subprocess.run(["bash", "-c", f"source <(sed -n '/^readme_command()/,/^}}/p' .ci/run); "
