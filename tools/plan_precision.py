@@ -43,7 +43,8 @@ def main():
     data = ds.load(["rgb", "depth", "mask", "action"], episodes=idx)
     cem = CEMConfig(population=args.population, iterations=args.iterations, action_limit=0.7)
     window = args.steps + 1
-    ref_model, ref_cfg, _ = load_model(args.run)
+    ref_model = load_model(args.run)[0]
+    obs = lambda t: {k: data[k][:, t] for k in ("rgb", "depth", "mask")}  # noqa: E731
 
     @jax.jit
     def score(images, actions, first, plan):  # the float32 model's predicted reward of each env's action
@@ -55,7 +56,6 @@ def main():
         model, cfg, _ = load_model(args.run, compute_dtype=compute, activation_dtype=act)
         planner = WorldModelPlanner(model, cfg, cem, window)
         hist = History(window)
-        obs = lambda t: {k: data[k][:, t] for k in ("rgb", "depth", "mask")}  # noqa: E731
         rows = []
         for t in range(args.steps):
             if t == 0:
@@ -66,11 +66,9 @@ def main():
             plan = planner.plan(img, actions, first, jnp.asarray(data["mask"][:, t]), jax.random.key(t))
             rows.append((plan.actions, np.asarray(score(img, actions, first, jnp.asarray(plan.actions))),
                          plan.predicted_reward))
-        plans[name] = rows
-        chosen = np.stack([r[0] for r in rows])
-        ref = np.stack([r[0] for r in plans["float32"]])
-        f32_reward, own_reward = np.stack([r[1] for r in rows]), np.stack([r[2] for r in rows])
-        ref_reward = np.stack([r[1] for r in plans["float32"]])
+        chosen, f32_reward, own_reward = (np.stack(x) for x in zip(*rows))  # (steps, episodes, ...)
+        plans[name] = chosen, f32_reward
+        ref, ref_reward = plans["float32"]
         print(json.dumps({
             "precision": name, "compute_dtype": compute, "activation_dtype": act, "states": int(chosen.size // 4),
             "device": jax.devices()[0].device_kind,
