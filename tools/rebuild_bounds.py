@@ -51,14 +51,14 @@ def main():
     builds = {k: [None] * envs for k in tests}
     call = {}
 
-    def touching(P, r, s):  # pairs (i < j) within r that may touch (simcloth.cloth._may_touch)
+    def touching(P, r):  # pairs (i < j) within r that may touch (simcloth.cloth._may_touch)
         pr = cKDTree(P).query_pairs(r, output_type="ndarray")
         dr = rest[pr[:, 0]] - rest[pr[:, 1]]
         keep = (np.hypot(dr[:, 0], dr[:, 1]) > 1.5 * h0) | (np.abs(dr[:, 2]) > layer_dz)
         return pr[keep]
 
-    def clearance(P, cap, reach, h, s):
-        pr = touching(P, cap, s)
+    def clearance(P, cap, reach, h):
+        pr = touching(P, cap)
         d = np.linalg.norm(P[pr[:, 0]] - P[pr[:, 1]], axis=1)
         out = np.full(len(P), cap)
         far = d > reach
@@ -87,31 +87,30 @@ def main():
                     return True
         return False
 
-    def build(k, P, h, s):
+    def build(k, P, h):
         if k in ("box", "need"):
-            return P.copy(), {tuple(p) for p in touching(P, (1 + skin) * h, s)} if k == "need" else None
+            return P.copy(), {tuple(p) for p in touching(P, (1 + skin) * h)} if k == "need" else None
         c = float(k.split("-")[1]) * h
-        limit = clearance(P, c, (1 + skin) * h, h, s) if k.startswith("clear") else np.full(len(P), skin * h)
+        limit = clearance(P, c, (1 + skin) * h, h) if k.startswith("clear") else np.full(len(P), skin * h)
         return P.copy(), np.floor(P / c).astype(int), limit, c
 
-    def stale(k, b, P, h, s):
+    def stale(k, b, P, h):
         if k == "box":
             return diag(P - b[0]) > skin * h
         if k == "need":
-            return any(tuple(p) not in b[1] for p in touching(P, h, s))
+            return any(tuple(p) not in b[1] for p in touching(P, h))
         _, cell, limit, c = b
         return diag(P - b[0]) > c - h or cells_outgrew(P - b[0], cell, limit)
 
     def analyse():
         P_all, frozen = solver.p.numpy().reshape(envs, n, 3), call["frozen"].numpy()
         for e in np.flatnonzero(frozen == 0):
-            s = float(call["scale"][e])
-            P, h = P_all[e], h0 * s
+            P, h = P_all[e], h0 * float(call["scale"][e])
             for k in tests:
                 b = builds[k][e]
-                if call["fresh"] or stale(k, b, P, h, s):  # every call starts with a build, as the solver's
+                if call["fresh"] or stale(k, b, P, h):  # every call starts with a build, as the solver's
                     counts[k][e] += 1
-                    builds[k][e] = build(k, P, h, s)
+                    builds[k][e] = build(k, P, h)
         call["fresh"] = False
 
     run_skin, simulate = solver._run_skin, solver.simulate
