@@ -50,7 +50,7 @@ class WorldModel(nnx.Module):
 
     def reward(self, states):
         """Predicted reward (mean) for each state, shape states' leading axes."""
-        return self.reward_head(dists.features(states))[..., 0]
+        return self.reward_head((states["deter"], states["stoch"]))[..., 0]  # = features(states), unconcatenated
 
     def param_groups(self) -> dict[str, list[nnx.Module]]:
         """Named groups of submodules for the parameter table."""

@@ -13,8 +13,9 @@ import jax.numpy as jnp
 
 
 def gaussian_stats(raw, min_std: float | None):
-    """Split raw outputs into mean and std: softplus + min_std (PlaNet) or 2*sigmoid(x/2) (TransDreamer)."""
-    mean, x = jnp.split(raw, 2, axis=-1)
+    """Split raw outputs (or take the pair (mean, raw std)) into mean and std: softplus + min_std (PlaNet) or
+    2*sigmoid(x/2) (TransDreamer)."""
+    mean, x = raw if isinstance(raw, tuple) else jnp.split(raw, 2, axis=-1)
     std = jax.nn.softplus(x) + min_std if min_std is not None else 2.0 * jax.nn.sigmoid(x / 2.0)
     return {"mean": mean, "std": std}
 
@@ -24,25 +25,29 @@ def categorical_stats(raw, variables: int, classes: int):
 
 
 def noise(key, stats):
-    """Noise that :func:`sample_with` turns into a sample: N(0, 1) (Gaussian) or Gumbel (categorical).
+    """Noise that :func:`sample_with` turns into a sample: N(0, 1) (Gaussian) or Gumbel (categorical); None
+    (the mode) when ``key`` is None.
 
-    Zeros give the mode. Drawing noise separately lets scans take it as input and lets two code paths
-    (cached / uncached imagination) share exactly the same randomness.
+    Drawing noise separately lets scans take it as input and lets two code paths (cached / uncached
+    imagination) share exactly the same randomness.
     """
+    if key is None:
+        return None
     if "mean" in stats:
-        shape = stats["mean"].shape
-        return jnp.zeros(shape) if key is None else jax.random.normal(key, shape)
-    shape = stats["logits"].shape
-    return jnp.zeros(shape) if key is None else jax.random.gumbel(key, shape)
+        return jax.random.normal(key, stats["mean"].shape)
+    return jax.random.gumbel(key, stats["logits"].shape)
 
 
 def sample_with(stats, eps):
-    """Reparameterised Gaussian sample, or straight-through one-hot sample (Gumbel-max) of categoricals."""
+    """Reparameterised Gaussian sample, or straight-through one-hot sample (Gumbel-max) of categoricals; the mode
+    when ``eps`` is None. Why not zero noise for the mode: ``mean + std * 0`` still computes the std (a softplus
+    over every candidate, 5 % of a CPU planning step), since XLA may not fold ``x * 0`` away."""
     if "mean" in stats:
-        return stats["mean"] + stats["std"] * eps
+        return stats["mean"] if eps is None else stats["mean"] + stats["std"] * eps
     logits = stats["logits"]
     probs = jax.nn.softmax(logits, axis=-1)
-    onehot = jax.nn.one_hot(jnp.argmax(logits + eps, -1), logits.shape[-1], dtype=logits.dtype)
+    onehot = jax.nn.one_hot(jnp.argmax(logits if eps is None else logits + eps, -1), logits.shape[-1],
+                            dtype=logits.dtype)
     onehot = onehot + probs - jax.lax.stop_gradient(probs)
     return onehot.reshape(logits.shape[:-2] + (-1,))
 

@@ -76,6 +76,33 @@ def linear(in_dim: int, out_dim: int, *, dtype=jnp.float32, out_dtype=jnp.float3
     return nnx.Linear(in_dim, out_dim, dtype=dtype, preferred_element_type=out_dtype, rngs=rngs, **kw)
 
 
+def _dense(layer: nnx.Linear, x, kernel, bias):
+    """``x @ kernel + bias`` computed exactly as ``layer`` computes its own (dtypes, precision, accumulation)."""
+    x, kernel, bias = layer.promote_dtype((x, kernel, bias), dtype=layer.dtype)
+    y = layer.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())), precision=layer.precision,
+                          preferred_element_type=layer.preferred_element_type)
+    return y if bias is None else y + bias
+
+
+def linear_blocks(layer: nnx.Linear, x, blocks: int) -> list:
+    """``layer(x)`` as ``blocks`` equal column blocks, one matmul each. Why: XLA drops a matmul whose output
+    nothing reads, but not half of one (planning reads a Gaussian's mean, never its std)."""
+    kernel, bias = layer.kernel[...], layer.bias[...]
+    n = kernel.shape[1] // blocks
+    return [_dense(layer, x, kernel[:, i * n:(i + 1) * n], bias[i * n:(i + 1) * n]) for i in range(blocks)]
+
+
+def linear_on_parts(layer: nnx.Linear, parts):
+    """``layer(concatenate(parts, -1))`` as a sum of one matmul per part, without building the concatenation (a
+    copy of every candidate's features in each CEM iteration)."""
+    kernel, bias = layer.kernel[...], layer.bias[...]
+    y, row = None, 0
+    for x in parts:
+        term = _dense(layer, x, kernel[row:row + x.shape[-1]], bias if y is None else None)
+        y, row = term if y is None else y + term, row + x.shape[-1]
+    return y
+
+
 class MLP(nnx.Module):
     """Dense layers ``dims[0] -> ... -> dims[-1]`` with an activation between (none after the last). Hidden layers
     return ``act_dtype``, the last float32 (distributions and rewards are float32)."""
@@ -87,8 +114,9 @@ class MLP(nnx.Module):
         self.act = act
 
     def __call__(self, x):
+        """``x`` (..., dims[0]), or a tuple of parts whose last axes concatenate to it (see linear_on_parts)."""
         for i, layer in enumerate(self.layers):
-            x = layer(x)
+            x = linear_on_parts(layer, x) if isinstance(x, tuple) else layer(x)
             if i < len(self.layers) - 1:
                 x = ACTS[self.act](x)
         return x

@@ -14,7 +14,7 @@ from flax import nnx
 from worldmodel import dists
 from worldmodel.base import WorldModel, segment_starts
 from worldmodel.config import ACTION_DIM, ModelConfig
-from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, GRUCell, linear
+from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, GRUCell, linear, linear_blocks, linear_on_parts
 
 
 class RSSM(WorldModel):
@@ -51,8 +51,8 @@ class RSSM(WorldModel):
         return self.gru(jax.nn.relu(self.embed_state_action(jnp.concatenate([z, a], -1))), h)
 
     def _prior(self, h):
-        raw = self.prior_out(jax.nn.relu(self.prior_hidden(h)))
-        return dists.gaussian_stats(raw, self.cfg.rssm.min_std)
+        mean, raw_std = linear_blocks(self.prior_out, jax.nn.relu(self.prior_hidden(h)), 2)
+        return dists.gaussian_stats((mean, raw_std), self.cfg.rssm.min_std)
 
     def _post(self, h, embed_part):
         # The embedding's share of the first posterior layer is precomputed for all steps (embed_part).
@@ -61,8 +61,8 @@ class RSSM(WorldModel):
         return dists.gaussian_stats(self.post_out(jax.nn.relu(x)), self.cfg.rssm.min_std)
 
     def _noise(self, key, batch, steps):
-        shape = (steps, batch, self.cfg.rssm.stoch)
-        return jnp.zeros(shape) if key is None else jax.random.normal(key, shape)
+        """(steps, batch, stoch) N(0, 1) noise, or None (the mode) without a key."""
+        return None if key is None else jax.random.normal(key, (steps, batch, self.cfg.rssm.stoch))
 
     # -- interface -----------------------------------------------------------------------------------------------
     def infer(self, images, actions, is_first, key=None, dropout_key=None):
@@ -105,13 +105,12 @@ class RSSM(WorldModel):
 
         # First step: a shared (batch-1) context's hidden projection is computed once, not per candidate.
         h0, z0 = context["deter"], context["stoch"]
-        x = jax.nn.relu(self.embed_state_action(jnp.concatenate([jnp.broadcast_to(z0, (B,) + z0.shape[1:]),
-                                                                 actions[:, 0]], -1)))
+        x = jax.nn.relu(linear_on_parts(self.embed_state_action, (z0, actions[:, 0])))  # z0's share once
         h = self.gru(x, jnp.broadcast_to(h0, (B,) + h0.shape[1:]), hh=self.gru.hh(h0))
         prior = self._prior(h)
-        z = dists.sample_with(prior, noise[0])
+        z = dists.sample_with(prior, None if noise is None else noise[0])
         first = {"deter": h, "stoch": z, **prior}
-        xs = (jnp.swapaxes(actions[:, 1:], 0, 1), noise[1:])
+        xs = (jnp.swapaxes(actions[:, 1:], 0, 1), None if noise is None else noise[1:])
         _, rest = jax.lax.scan(step, (h, z), xs)
         return jax.tree.map(lambda f, r: jnp.concatenate([f[:, None], jnp.swapaxes(r, 0, 1)], 1), first, rest)
 

@@ -24,7 +24,7 @@ from flax import nnx
 from worldmodel import dists
 from worldmodel.base import WorldModel, broadcast_context, segment_starts
 from worldmodel.config import ACTION_DIM, ModelConfig, TSSMConfig
-from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout, linear
+from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout, linear, linear_on_parts
 
 
 # Imagination horizons up to this run as an unrolled loop without preallocated caches (see TSSM.imagine).
@@ -105,20 +105,18 @@ class TSSM(WorldModel):
             return dists.gaussian_stats(raw, None)
         return dists.categorical_stats(raw, t.stoch_size, t.classes)
 
-    def _noise_shape(self, lead):
-        t = self.cfg.tssm
-        return lead + ((t.stoch_size,) if t.stoch == "gaussian" else (t.stoch_size, t.classes))
-
     def _noise(self, key, lead):
-        shape = self._noise_shape(lead)
+        """N(0, 1) or Gumbel noise for ``lead`` latents, or None (the mode) without a key."""
+        t = self.cfg.tssm
         if key is None:
-            return jnp.zeros(shape)
-        if self.cfg.tssm.stoch == "gaussian":
-            return jax.random.normal(key, shape)
-        return jax.random.gumbel(key, shape)
+            return None
+        if t.stoch == "gaussian":
+            return jax.random.normal(key, lead + (t.stoch_size,))
+        return jax.random.gumbel(key, lead + (t.stoch_size, t.classes))
 
     def _token(self, z_prev, a, pos):
-        x = jax.nn.elu(self.token_net(jnp.concatenate([z_prev, a], -1)))
+        """Token for latents z_prev and actions a; z_prev may have batch 1 (a shared context) against a's B."""
+        x = jax.nn.elu(linear_on_parts(self.token_net, (z_prev, a)))
         return x + sinusoid(pos, self.cfg.tssm.d_model).astype(x.dtype)
 
     def _layer_keys(self, key):
@@ -190,7 +188,7 @@ class TSSM(WorldModel):
             context = broadcast_context(context, B)
         ck, cv, valid = context["k"], context["v"], context["valid"]
         pos0 = jnp.broadcast_to(context["pos"], (B,))
-        z0 = jnp.broadcast_to(context["stoch"], (B,) + context["stoch"].shape[1:])
+        z0 = context["stoch"]  # batch 1 when shared: its share of the first token is computed once
         scale = 1.0 / math.sqrt(t.head_dim)
         m_ctx = valid[0][None, None, :] if shared else valid[:, None, :]
 
@@ -234,7 +232,7 @@ class TSSM(WorldModel):
 
             z, out = z0, []
             for i in range(K):
-                z, o = step(z, actions[:, i], eps[i], i, grow)
+                z, o = step(z, actions[:, i], None if eps is None else eps[i], i, grow)
                 out.append(o)
             return jax.tree.map(lambda *xs: jnp.stack(xs, 1), *out)
 
@@ -253,6 +251,7 @@ class TSSM(WorldModel):
             return (z, tuple(nk), tuple(nv)), o
 
         buf = tuple(jnp.zeros((B, K, t.heads, t.head_dim), ck.dtype) for _ in self.blocks)
+        z0 = jnp.broadcast_to(z0, (B,) + z0.shape[1:])  # a scan's carry keeps its shape
         _, states = jax.lax.scan(body, (z0, buf, buf), (jnp.swapaxes(actions, 0, 1), eps, slots))
         return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), states)
 
@@ -277,6 +276,6 @@ class TSSM(WorldModel):
             mask = (seg_all[:, :, None] == seg_all[:, None, :]) & causal
             h = self.transformer(tokens, mask)[0][:, -1]
             prior = self._stats(self.prior_net(h))
-            z = dists.sample_with(prior, eps[i])
+            z = dists.sample_with(prior, None if eps is None else eps[i])
             out.append({"deter": h, "stoch": z, **prior})
         return jax.tree.map(lambda *xs: jnp.stack(xs, 1), *out)
