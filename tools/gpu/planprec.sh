@@ -3,16 +3,27 @@
 # bfloat16 compute) with float32 and with bfloat16 activations (model.activation_dtype), at ENVS envs (default
 # "1 40"), in one call so the two compare. JSON lines go to $OUT/planners.jsonl; PROFILE=1 also traces each
 # (tools/trace_summary.py reads the traces). For what the precision does to the plans: tools/plan_precision.py.
+# BASE=REV also runs revision REV's tree (git archive), alternating with this one for ROUNDS rounds (default 1);
+# its rows go to $OUT/planners_base.jsonl.
 # XLA_FLAGS is passed on and recorded in each row, e.g. (Triton GEMMs, which may fuse the LayerNorms into them):
 #   XLA_FLAGS=--xla_gpu_triton_gemm_any=true ACTIVATIONS=bfloat16 ENVS=1 bash tools/gpu/planprec.sh
 set -uo pipefail
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
+export PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/planprec}; mkdir -p "$OUT"
 prof=(); [ "${PROFILE:-0}" = 1 ] && prof=(--profile /tmp/prof)
-for act in ${ACTIVATIONS:-float32 bfloat16}; do
-  timeout 100 python3 benchmarks/planners.py --models tssm --envs ${ENVS:-1 40} --repeats 5 "${prof[@]}" \
-    --set model.compute_dtype=bfloat16 --set model.activation_dtype="$act" 2>&1 | tee -a "$OUT/planprec.log" \
-    | grep '^{' | tee -a "$OUT/planners.jsonl"
+trees=("$PWD:planners")
+if [ -n "${BASE:-}" ]; then
+  mkdir -p /tmp/base_tree && git archive "$BASE" | tar x -C /tmp/base_tree && trees+=("/tmp/base_tree:planners_base")
+fi
+for _ in $(seq "${ROUNDS:-1}"); do
+  for tree in "${trees[@]}"; do
+    for act in ${ACTIVATIONS:-float32 bfloat16}; do
+      (cd "${tree%%:*}" && PYTHONPATH=/tmp/site:$PWD timeout 100 python3 benchmarks/planners.py --models tssm \
+        --envs ${ENVS:-1 40} --repeats 5 "${prof[@]}" --set model.compute_dtype=bfloat16 \
+        --set model.activation_dtype="$act") 2>&1 | tee -a "$OUT/planprec.log" | grep '^{' \
+        | tee -a "$OUT/${tree##*:}.jsonl"
+    done
+  done
 done
 for d in /tmp/prof/*/; do
   f=$(ls -t "$d"plugins/profile/*/perfetto_trace.json.gz 2>/dev/null | head -1)
