@@ -246,6 +246,30 @@ def test_rssm_imagine_continues_observe():
     _close(step["std"][:, 0], prior["std"][:, -1])
 
 
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_split_matmuls_equal_the_layer(dtype):
+    """The planner's cheaper forms of a dense layer: column blocks (the Gaussian's mean without its std) and a sum
+    over input parts (features without their concatenation; a part may have batch 1 against the others' B) give
+    the layer's own output, in its dtypes; and the mode of a latent is its noise-free sample."""
+    from worldmodel import dists, layers
+
+    layer = layers.linear(7, 6, dtype=jnp.dtype(dtype), rngs=nnx.Rngs(0))
+    x = jax.random.normal(jax.random.key(1), (5, 7))
+    want = layer(x)
+    mean, std = layers.linear_blocks(layer, x, 2)
+    assert mean.dtype == want.dtype == jnp.float32
+    _close(jnp.concatenate([mean, std], -1), want, 1e-6)
+    parts = layers.linear_on_parts(layer, (x[:1, :3], x[:, 3:]))
+    whole = layer(jnp.concatenate([jnp.broadcast_to(x[:1, :3], (5, 3)), x[:, 3:]], -1))
+    _close(parts, whole, 1e-2 if dtype == "bfloat16" else 1e-5)  # two float32 sums instead of one
+    stats = dists.gaussian_stats((mean, std), 0.1)
+    assert dists.noise(None, stats) is None
+    np.testing.assert_array_equal(dists.sample(stats, None), stats["mean"])
+    np.testing.assert_array_equal(dists.sample_with(stats, jnp.zeros_like(mean)), dists.sample(stats, None))
+    logits = {"logits": jax.random.normal(jax.random.key(2), (5, 3, 4))}
+    np.testing.assert_array_equal(dists.sample_with(logits, None), dists.sample_with(logits, jnp.zeros((5, 3, 4))))
+
+
 def test_image_config_channels():
     img = ImageConfig(inputs=("rgb", "depth", "mask"), outputs=("mask",))
     assert (img.in_channels, img.out_channels) == (5, 1)
