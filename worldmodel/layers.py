@@ -6,6 +6,7 @@ Images are channels-last (..., H, W, C). Convolutions use VALID padding so the s
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -206,6 +207,36 @@ def _shift_sum_bwd(res, g):
 _shift_sum.defvjp(_shift_sum_fwd, _shift_sum_bwd)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _col2im(x, w, J: int):
+    """``_shift_sum`` of ``x @ w`` (taps J x J), with a gradient of one matmul per tap. Why (CPU): through
+    _shift_sum's gradient, the output gradient's taps were copied out, stacked into one array and transposed for
+    the kernel's gradient, three copies of a tensor J * J times the layer's output (of the 13 -> 30 layer, ~1 s of
+    a 7 s RSSM update on a 2-core CPU); per tap, only the slices are copied."""
+    n, h, wd = x.shape[:3]
+    return _shift_sum((x @ w).reshape(n, h, wd, J, J, -1))
+
+
+def _col2im_fwd(x, w, J):
+    return _col2im(x, w, J), (x, w)
+
+
+def _col2im_bwd(J, res, g):
+    x, w = res
+    n, h, wd, cin = x.shape
+    w4 = w.reshape(cin, J, J, -1)
+    dx, dw = 0.0, []
+    for a in range(J):
+        for b in range(J):
+            tap = g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + wd].astype(x.dtype)  # as _shift_sum_bwd
+            dx = dx + jnp.einsum("nhwc,kc->nhwk", tap, w4[:, a, b], preferred_element_type=jnp.float32)
+            dw.append(jnp.einsum("nhwk,nhwc->kc", x, tap, preferred_element_type=jnp.float32))
+    return dx.astype(x.dtype), jnp.stack(dw, 1).reshape(w.shape).astype(w.dtype)
+
+
+_col2im.defvjp(_col2im_fwd, _col2im_bwd)
+
+
 def conv_transpose(layer: nnx.ConvTranspose, x, stride: int, library: bool = False):
     """``layer(x)`` (VALID, ``stride``) as one stride-1 convolution whose output channels are the stride x stride
     output phases, interleaved afterwards (sub-pixel form; equal up to rounding), run as col2im
@@ -237,10 +268,11 @@ def _subpixel(x, flip, stride: int):
         z = (x @ flip.transpose(2, 0, 1, 3).reshape(cin, k * k * cout)).reshape(n, h, w, k, k, cout)
         z = jnp.pad(z, ((0, 0),) * 3 + ((0, p), (0, p), (0, 0))).reshape(n, h, w, J, s, J, s, cout)
         z = z[:, :, :, ::-1, :, ::-1].transpose(0, 1, 2, 3, 5, 4, 6, 7)
+        y = _shift_sum(z.reshape(n, h, w, J, J, s * s * cout))
     else:  # the kernel rearranged instead, so that the matmul writes z in the layout summed (no copy of z)
         sub = flip.reshape(J, s, J, s, cin, cout)[::-1, :, ::-1].transpose(4, 0, 2, 1, 3, 5)
-        z = x @ sub.reshape(cin, J * J * s * s * cout)
-    y = _shift_sum(z.reshape(n, h, w, J, J, s * s * cout))
+        sub = sub.reshape(cin, J * J * s * s * cout)
+        y = _col2im(x, sub, J) if not _library_layer(None) else _shift_sum((x @ sub).reshape(n, h, w, J, J, -1))
     qh, qw = y.shape[1:3]
     y = y.reshape(n, qh, qw, s, s, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, qh * s, qw * s, cout)
     return y[:, : (h - 1) * s + k, : (w - 1) * s + k]
