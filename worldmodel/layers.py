@@ -188,9 +188,10 @@ def _shift_sum(z):
     written out because XLA would otherwise scatter into J x J zero tensors of z's padded size (tens of GB at a
     decoder's size); it is J x J slices of the output gradient (im2col)."""
     J = z.shape[3]
-    zp = jnp.pad(z, ((0, 0), (J - 1, J - 1), (J - 1, J - 1), (0, 0), (0, 0), (0, 0)))
-    qh, qw = z.shape[1] + J - 1, z.shape[2] + J - 1
-    return sum(zp[:, a: a + qh, b: b + qw, a, b].astype(jnp.float32) for a in range(J) for b in range(J))
+    # each tap padded into place (not z padded once and sliced: XLA materialised that padded copy of z, the
+    # largest tensor of the layer, 8 % of a CPU RSSM update); the same sums in the same order
+    return sum(jnp.pad(z[:, :, :, a, b].astype(jnp.float32), ((0, 0), (J - 1 - a, a), (J - 1 - b, b), (0, 0)))
+               for a in range(J) for b in range(J))
 
 
 def _shift_sum_fwd(z):
