@@ -16,7 +16,22 @@ from flax import nnx
 
 from worldmodel.config import DecoderConfig, EncoderConfig
 
-ACTS = {"relu": jax.nn.relu, "elu": jax.nn.elu}
+@jax.custom_vjp
+def relu(x):
+    """``jax.nn.relu`` whose gradient reads its output, not its input: the output is kept for the next layer's
+    gradient anyway, where the library's form also keeps a mask of the input (per conv layer a second array of
+    the activation's shape stacked over the CPU decoder's pieces)."""
+    return jnp.maximum(x, 0)
+
+
+def _relu_fwd(x):
+    y = jnp.maximum(x, 0)
+    return y, y
+
+
+relu.defvjp(_relu_fwd, lambda y, g: (jnp.where(y > 0, g, 0).astype(g.dtype),))
+
+ACTS = {"relu": relu, "elu": jax.nn.elu}
 
 
 def dropout(x, rate: float, key):
