@@ -270,6 +270,18 @@ def test_split_matmuls_equal_the_layer(dtype):
     np.testing.assert_array_equal(dists.sample_with(logits, None), dists.sample_with(logits, jnp.zeros((5, 3, 4))))
 
 
+def test_relu_matches_the_library_relu():
+    """layers.relu (gradient from its output) gives jax.nn.relu's values and gradients, at 0 too."""
+    from worldmodel import layers
+
+    x = jnp.array([-1.5, -0.0, 0.0, 0.25, 3.0])
+    for dt in (jnp.float32, jnp.bfloat16):
+        xd = x.astype(dt)
+        np.testing.assert_array_equal(layers.relu(xd), jax.nn.relu(xd))
+        g = jax.grad(lambda v, f: jnp.sum(f(v) * jnp.arange(5.0).astype(dt)), argnums=0)
+        np.testing.assert_array_equal(g(xd, layers.relu), g(xd, jax.nn.relu))
+
+
 def test_image_config_channels():
     img = ImageConfig(inputs=("rgb", "depth", "mask"), outputs=("mask",))
     assert (img.in_channels, img.out_channels) == (5, 1)
