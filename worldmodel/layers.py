@@ -6,7 +6,6 @@ Images are channels-last (..., H, W, C). Convolutions use VALID padding so the s
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
@@ -112,11 +111,9 @@ def linear_on_parts(layer: nnx.Linear, parts):
     """``layer(concatenate(parts, -1))`` as a sum of one matmul per part, without building the concatenation (a
     copy of every candidate's features in each CEM iteration)."""
     kernel, bias = layer.kernel[...], layer.bias[...]
-    y, row = None, 0
-    for x in parts:
-        term = _dense(layer, x, kernel[row:row + x.shape[-1]], bias if y is None else None)
-        y, row = term if y is None else y + term, row + x.shape[-1]
-    return y
+    rows = np.cumsum([0] + [x.shape[-1] for x in parts])
+    terms = [_dense(layer, x, kernel[a:b], bias if a == 0 else None) for x, a, b in zip(parts, rows, rows[1:])]
+    return sum(terms[1:], terms[0])
 
 
 class MLP(nnx.Module):
@@ -223,18 +220,21 @@ def _shift_sum_bwd(res, g):
 _shift_sum.defvjp(_shift_sum_fwd, _shift_sum_bwd)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _col2im(x, w, J: int):
-    """``_shift_sum`` of ``x @ w`` (taps J x J), with a gradient of one matmul per tap. Why (CPU): through
-    _shift_sum's gradient, the output gradient's taps were copied out, stacked into one array and transposed for
-    the kernel's gradient, three copies of a tensor J * J times the layer's output (of the 13 -> 30 layer, ~1 s of
-    a 7 s RSSM update on a 2-core CPU); per tap, only the slices are copied."""
+def _matmul_shift_sum(x, w, J: int):
+    """``_shift_sum`` of ``x @ w``, whose columns are J x J taps of each output pixel's contributions."""
     n, h, wd = x.shape[:3]
     return _shift_sum((x @ w).reshape(n, h, wd, J, J, -1))
 
 
+# The same with a gradient of one matmul per tap. Why (CPU): through _shift_sum's gradient, the output gradient's
+# taps were copied out, stacked into one array and transposed for the kernel's gradient, three copies of a tensor
+# J * J times the layer's output (of the 13 -> 30 layer, ~1 s of a 7 s RSSM update on a 2-core CPU); per tap,
+# only the slices are copied.
+_col2im = jax.custom_vjp(_matmul_shift_sum, nondiff_argnums=(2,))
+
+
 def _col2im_fwd(x, w, J):
-    return _col2im(x, w, J), (x, w)
+    return _matmul_shift_sum(x, w, J), (x, w)
 
 
 def _col2im_bwd(J, res, g):
@@ -288,7 +288,7 @@ def _subpixel(x, flip, stride: int):
     else:  # the kernel rearranged instead, so that the matmul writes z in the layout summed (no copy of z)
         sub = flip.reshape(J, s, J, s, cin, cout)[::-1, :, ::-1].transpose(4, 0, 2, 1, 3, 5)
         sub = sub.reshape(cin, J * J * s * s * cout)
-        y = _col2im(x, sub, J) if not _library_layer(None) else _shift_sum((x @ sub).reshape(n, h, w, J, J, -1))
+        y = (_matmul_shift_sum if _library_layer(None) else _col2im)(x, sub, J)
     qh, qw = y.shape[1:3]
     y = y.reshape(n, qh, qw, s, s, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, qh * s, qw * s, cout)
     return y[:, : (h - 1) * s + k, : (w - 1) * s + k]
