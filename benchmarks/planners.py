@@ -25,11 +25,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from clothwm.hugepages import reexec_with_huge_pages  # noqa: E402
-from planners.agents import MPCAgent, OracleAgent, ScriptedAgent  # noqa: E402
 from planners.cem import CEMConfig  # noqa: E402
-from planners.evaluate import run_episodes  # noqa: E402
 from planners.mpc import History, WorldModelPlanner  # noqa: E402
-from simcloth import make_env, policies  # noqa: E402
 from worldmodel.config import load_config  # noqa: E402
 from worldmodel.models import build_model  # noqa: E402
 from worldmodel.synthetic import episodes  # noqa: E402
@@ -75,6 +72,11 @@ def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int
 
 
 def bench_live(agent_names, episodes_n: int, steps: int, cem: CEMConfig, resolution: int) -> list[dict]:
+    # Here, not at the top: timing the planner alone needs no simulator (nor warp).
+    from planners.agents import MPCAgent, OracleAgent, ScriptedAgent
+    from planners.evaluate import run_episodes
+    from simcloth import make_env, policies
+
     overrides = {} if resolution == 64 else {"garment_params": {"resolution": resolution}}
     env = make_env("towel", num_envs=episodes_n, init="crumpled", **overrides)
     t0 = time.perf_counter()

@@ -20,6 +20,7 @@ from flax import nnx
 from planners.cem import CEMConfig, cem
 from worldmodel import data as wdata
 from worldmodel.checkpoint import CheckpointError, load_model
+from worldmodel.layers import cast_to_compute_dtype
 
 
 class PlannerError(ValueError):
@@ -68,21 +69,25 @@ class WorldModelPlanner:
         self.cem_cfg = cem_cfg
         self.window = window
         graphdef, params = nnx.split(model)
-        self._params = params
+        # The candidates' roll-outs run inside CEM's loop through a copy whose weights are already in the compute
+        # dtype: cast inside the jitted plan, XLA moves the casts into the loop and repeats them every iteration.
+        rollout = nnx.clone(model)
+        cast_to_compute_dtype(rollout)
+        self._params = (params, nnx.state(rollout))
         self._plan = jax.jit(self._build(graphdef))
 
     def _build(self, graphdef):
         cfg = self.cem_cfg
 
         def plan(params, images, actions, is_first, masks, keys, means):
-            model = nnx.merge(graphdef, params)
+            model, rollout = nnx.merge(graphdef, params[0]), nnx.merge(graphdef, params[1])
 
             def one(img, act, first, mask, key, mean):
                 _, ctx = model.observe(img[None], act[None], first[None])
 
                 def cost(cand, k):
-                    states = model.imagine(ctx, cand, k if cfg.sample_imagination else None)
-                    return -model.reward(states).sum(-1)
+                    states = rollout.imagine(ctx, cand, k if cfg.sample_imagination else None)
+                    return -rollout.reward(states).sum(-1)
 
                 best, info = cem(cost, key, cfg, mask, mean)
                 nxt = model.imagine(ctx, best[None])

@@ -270,6 +270,33 @@ def test_split_matmuls_equal_the_layer(dtype):
     np.testing.assert_array_equal(dists.sample_with(logits, None), dists.sample_with(logits, jnp.zeros((5, 3, 4))))
 
 
+@pytest.mark.parametrize("name", ["tssm-tiny", "rssm-tiny"])
+def test_weights_cast_ahead_compute_exactly_what_the_layers_compute(name):
+    """cast_to_compute_dtype (the planner's roll-out copy) stores the dense and conv weights of a bfloat16 model in
+    bfloat16, leaves norms and the original model float32, and imagines and rewards bit-identically (the decoder's
+    head composes two kernels before its cast, so it rounds differently)."""
+    from worldmodel.layers import cast_to_compute_dtype
+
+    cfg = load_config(CONFIGS / f"{name}.yaml", ["model.compute_dtype=bfloat16"]).model
+    model = build_model(cfg, seed=1)
+    copy = nnx.clone(model)
+    cast_to_compute_dtype(copy)
+    kinds = lambda m: {(type(x).__name__, str(v.dtype))  # noqa: E731
+                       for _, x in m.iter_modules() for v in jax.tree.leaves(nnx.state(x, nnx.Param))}
+    assert ("Linear", "bfloat16") in kinds(copy) and ("Linear", "float32") not in kinds(copy)
+    assert ("Linear", "bfloat16") not in kinds(model)
+    images, actions, is_first = _inputs()
+    _, ctx = jax.jit(lambda i, a, f: model.observe(i, a, f))(images, actions, is_first)
+
+    def roll(m):
+        states = m.imagine(ctx, actions[:, :K], jax.random.key(3))
+        return states, m.reward(states), m.decode(states)
+
+    (states, reward, image), want = jax.jit(lambda: roll(copy))(), jax.jit(lambda: roll(model))()
+    jax.tree.map(np.testing.assert_array_equal, (states, reward), want[:2])
+    _close(image, want[2], 1e-2)
+
+
 def test_relu_matches_the_library_relu():
     """layers.relu (gradient from its output) gives jax.nn.relu's values and gradients, at 0 too."""
     from worldmodel import layers

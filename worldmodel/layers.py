@@ -365,3 +365,16 @@ class GRUCell(nnx.Module):
 def count_params(module: nnx.Module) -> int:
     """Number of trainable scalars in ``module`` (works on abstract modules from ``nnx.eval_shape``)."""
     return int(sum(x.size for x in jax.tree.leaves(nnx.state(module, nnx.Param))))
+
+
+def cast_to_compute_dtype(model: nnx.Module) -> None:
+    """Store, in place, every dense and convolution layer's kernel and bias in that layer's compute dtype. Each
+    layer casts them to it anyway, so what it computes does not change (bar ConvDecoder.head, which composes two
+    kernels before casting); what changes is where the cast runs. Why:
+    XLA sinks the casts of loop-invariant float32 weights into a loop (CEM's iterations) and repeats them on every
+    trip. For inference copies only: training keeps float32 parameters."""
+    for _, m in model.iter_modules():
+        if isinstance(m, (nnx.Linear, nnx.Conv, nnx.ConvTranspose)) and m.dtype is not None:
+            for p in (m.kernel, m.bias):
+                if p is not None:
+                    p.value = p.value.astype(m.dtype)
