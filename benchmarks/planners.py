@@ -71,21 +71,22 @@ def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int
             "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
-def bench_live(agent_names, episodes_n: int, steps: int, cem: CEMConfig, resolution: int) -> list[dict]:
+def bench_live(agent_names, episodes_n: int, steps: int, cem: CEMConfig, resolution: int,
+               overrides=()) -> list[dict]:
     # Here, not at the top: timing the planner alone needs no simulator (nor warp).
     from planners.agents import MPCAgent, OracleAgent, ScriptedAgent
     from planners.evaluate import run_episodes
     from simcloth import make_env, policies
 
-    overrides = {} if resolution == 64 else {"garment_params": {"resolution": resolution}}
-    env = make_env("towel", num_envs=episodes_n, init="crumpled", **overrides)
+    garment = {} if resolution == 64 else {"garment_params": {"resolution": resolution}}
+    env = make_env("towel", num_envs=episodes_n, init="crumpled", **garment)
     t0 = time.perf_counter()
     state = env.reset(jax.random.key(0))
     reset_s = time.perf_counter() - t0
     out = []
     for name in agent_names:
         if name in ("rssm", "tssm"):
-            cfg = load_config(CONFIGS / f"{name}.yaml")
+            cfg = load_config(CONFIGS / f"{name}.yaml", list(overrides))
             agent = MPCAgent.from_model(name, build_model(cfg.model), cfg, cem, steps + 1)
         elif name == "oracle":
             agent = OracleAgent(env)
@@ -97,7 +98,8 @@ def bench_live(agent_names, episodes_n: int, steps: int, cem: CEMConfig, resolut
         out.append({"bench": "live", "agent": name, "episodes": episodes_n, "steps": steps,
                     "resolution": resolution, "reset_s": round(reset_s, 2), "wall_s": round(wall, 2),
                     "plan_ms_per_action_median": round(float(np.median(rec["plan_ms"])), 2),
-                    "final_nc": round(float(rec["nc"][:, -1].mean()), 3), "device": _device()})
+                    "final_nc": round(float(rec["nc"][:, -1].mean()), 3), "device": _device(),
+                    "compute_dtype": getattr(agent, "compute_dtype", None)})
     return out
 
 
@@ -123,7 +125,7 @@ def main():
     cem = CEMConfig(population=args.population, iterations=args.iterations, horizon=args.horizon,
                     unroll=args.unroll)
     if args.live:
-        for row in bench_live(args.agents, args.episodes, args.steps, cem, args.resolution):
+        for row in bench_live(args.agents, args.episodes, args.steps, cem, args.resolution, args.set):
             print(json.dumps(row), flush=True)
         return
     for name in args.models:
