@@ -281,10 +281,15 @@ def test_weights_cast_ahead_compute_exactly_what_the_layers_compute(name):
     model = build_model(cfg, seed=1)
     copy = nnx.clone(model)
     cast_to_compute_dtype(copy)
-    kinds = lambda m: {(type(x).__name__, str(v.dtype))  # noqa: E731
-                       for _, x in m.iter_modules() for v in jax.tree.leaves(nnx.state(x, nnx.Param))}
+
+    def kinds(m):  # (layer type, parameter dtype) pairs
+        return {(type(x).__name__, str(v.dtype)) for _, x in nnx.iter_graph(m) if isinstance(x, nnx.Module)
+                for v in jax.tree.leaves(nnx.state(x, nnx.Param))}
+
     assert ("Linear", "bfloat16") in kinds(copy) and ("Linear", "float32") not in kinds(copy)
     assert ("Linear", "bfloat16") not in kinds(model)
+    assert ("LayerNorm", "bfloat16") not in kinds(copy)
+    assert name != "tssm-tiny" or ("LayerNorm", "float32") in kinds(copy)
     images, actions, is_first = _inputs()
     _, ctx = jax.jit(lambda i, a, f: model.observe(i, a, f))(images, actions, is_first)
 

@@ -369,12 +369,13 @@ def count_params(module: nnx.Module) -> int:
 
 def cast_to_compute_dtype(model: nnx.Module) -> None:
     """Store, in place, every dense and convolution layer's kernel and bias in that layer's compute dtype. Each
-    layer casts them to it anyway, so what it computes does not change (bar ConvDecoder.head, which composes two
-    kernels before casting); what changes is where the cast runs. Why:
+    layer casts them to it anyway, so what it computes does not change; what changes is where the cast runs. Not
+    so where a kernel is read raw (ConvDecoder.head composes two; the RSSM posterior's first layer multiplies in
+    float32): those see rounded weights, so the planner keeps the loaded model for observing and decoding. Why:
     XLA sinks the casts of loop-invariant float32 weights into a loop (CEM's iterations) and repeats them on every
     trip. For inference copies only: training keeps float32 parameters."""
-    for _, m in model.iter_modules():
+    for _, m in nnx.iter_graph(model):
         if isinstance(m, (nnx.Linear, nnx.Conv, nnx.ConvTranspose)) and m.dtype is not None:
             for p in (m.kernel, m.bias):
                 if p is not None:
-                    p.value = p.value.astype(m.dtype)
+                    p.set_value(p[...].astype(m.dtype))
