@@ -162,8 +162,15 @@ def _library_layer(cpu: bool | None) -> bool:
     return not (jax.default_backend() == "cpu" if cpu is None else cpu)
 
 
+# Input channels (after space-to-depth) from which _patch_conv multiplies tap by tap instead of through one
+# patches matrix. Forward + backward over 2,500 frames on a 2-core AMD Zen 3: 31x31x32 -> 64 (128 channels per
+# tap) 2.42 -> 2.10 s, 14x14x64 -> 128 1.04 -> 0.88 s; but 64x64x3 -> 32 (12 per tap) 1.37 -> 1.76 s.
+PER_TAP_CHANNELS = 64
+
+
 def _patch_conv(x, kernel, stride: int):
-    """VALID correlation (NHWC x HWIO) as unit-stride slices + one matmul (im2col). Why: XLA's CPU backend computes
+    """VALID correlation (NHWC x HWIO) as unit-stride slices + one matmul (im2col), or one matmul per slice from
+    ``PER_TAP_CHANNELS`` input channels. Why: XLA's CPU backend computes
     convolution gradients 2-50x slower than this form (e.g. 87 s against 2.7 s for a 13x13x64 -> 128 layer's
     forward + backward over 2,500 frames), while cuDNN on a GPU is faster than it. A strided convolution first
     folds each stride x stride block of pixels into channels (space-to-depth), which turns it into a stride-1 one
@@ -181,6 +188,8 @@ def _patch_conv(x, kernel, stride: int):
         kernel = kernel.reshape(J, s, J, s, c, kernel.shape[-1]).transpose(0, 2, 1, 3, 4, 5)
         k = J
     cols = [x[:, dy: dy + oh, dx: dx + ow] for dy in range(k) for dx in range(k)]
+    if x.shape[-1] >= PER_TAP_CHANNELS:  # one matmul per tap, summed: no patches tensor (k * k times the input)
+        return sum(c @ w for c, w in zip(cols, kernel.reshape(k * k, -1, kernel.shape[-1])))
     return jnp.concatenate(cols, -1) @ kernel.reshape(-1, kernel.shape[-1])
 
 
