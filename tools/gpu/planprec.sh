@@ -13,7 +13,7 @@ OUT=${OUT:-/tmp/planprec}; mkdir -p "$OUT"
 prof=(); [ "${PROFILE:-0}" = 1 ] && prof=(--profile /tmp/prof)
 trees=("$PWD:planners")
 if [ -n "${BASE:-}" ]; then
-  mkdir -p /tmp/base_tree && git archive "$BASE" | tar x -C /tmp/base_tree && trees+=("/tmp/base_tree:planners_base")
+  rm -rf /tmp/base_tree && mkdir -p /tmp/base_tree && git archive "$BASE" | tar x -C /tmp/base_tree && trees+=("/tmp/base_tree:planners_base")
   cp benchmarks/planners.py /tmp/base_tree/benchmarks/
 fi
 for _ in $(seq "${ROUNDS:-1}"); do

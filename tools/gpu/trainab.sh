@@ -7,7 +7,8 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/trainab}; mkdir -p "$OUT"
 : "${BASE:?set BASE to the revision to compare with}"
-mkdir -p /tmp/base_tree && git archive "$BASE" | tar x -C /tmp/base_tree && cp benchmarks/worldmodel.py /tmp/base_tree/benchmarks/
+rm -rf /tmp/base_tree && mkdir -p /tmp/base_tree && git archive "$BASE" | tar x -C /tmp/base_tree  # no stale files
+cp benchmarks/worldmodel.py /tmp/base_tree/benchmarks/
 for _ in $(seq "${ROUNDS:-2}"); do
   for tree in "/tmp/base_tree:$BASE" "$PWD:HEAD"; do
     for m in ${MODELS:-tssm}; do
