@@ -40,7 +40,7 @@ def _device():
 
 
 def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int, overrides=(),
-               profile: str | None = None) -> dict:
+               profile: str | None = None, warmup: int | None = None) -> dict:
     cfg = load_config(CONFIGS / f"{name}.yaml", list(overrides))
     planner = WorldModelPlanner(build_model(cfg.model), cfg, cem, window=21)
     eps = episodes(n=envs, T=observed, size=64, seed=0)
@@ -54,6 +54,9 @@ def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int
     t0 = time.perf_counter()
     planner.plan(img, act, first, masks, jax.random.key(0))
     compile_s = time.perf_counter() - t0
+    warmup = (0 if jax.default_backend() == "cpu" else 10) if warmup is None else warmup  # as in worldmodel.py
+    for i in range(warmup):
+        planner.plan(img, act, first, masks, jax.random.key(1000 + i))
     times = []
     for i in range(repeats):
         t0 = time.perf_counter()
@@ -66,7 +69,7 @@ def bench_plan(name: str, envs: int, cem: CEMConfig, observed: int, repeats: int
     return {"bench": "plan", "model": name, "envs": envs, "population": cem.population,
             "iterations": cem.iterations, "horizon": cem.horizon, "unroll": cem.unroll, "observed_steps": observed,
             "compile_s": round(compile_s, 2), "step_ms_median": round(step_ms, 2),
-            "ms_per_action": round(step_ms / envs, 2), "repeats": repeats, "device": _device(),
+            "ms_per_action": round(step_ms / envs, 2), "repeats": repeats, "warmup": warmup, "device": _device(),
             "compute_dtype": cfg.model.compute_dtype, "activation_dtype": cfg.model.activation_dtype,
             "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
@@ -112,7 +115,9 @@ def main():
     p.add_argument("--horizon", type=int, default=1)
     p.add_argument("--unroll", type=int, default=1, help="CEM iterations per compiled loop trip (cem.unroll)")
     p.add_argument("--observed", type=int, default=10, help="observed history length when planning")
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=5, help="timed planning steps (the median is reported)")
+    p.add_argument("--warmup", type=int, default=None,
+                   help="untimed planning steps after compiling (default: 10 on an accelerator, 0 on the CPU)")
     p.add_argument("--live", action="store_true", help="time a live evaluation instead")
     p.add_argument("--agents", nargs="+", default=["random", "oracle", "rssm", "tssm"])
     p.add_argument("--episodes", type=int, default=40)
@@ -131,7 +136,7 @@ def main():
     for name in args.models:
         for envs in args.envs:
             print(json.dumps(bench_plan(name, envs, cem, args.observed, args.repeats, args.set,
-                                               args.profile)), flush=True)
+                                        args.profile, args.warmup)), flush=True)
 
 
 if __name__ == "__main__":

@@ -53,7 +53,7 @@ def _block(tree):
 
 
 def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, overrides, profile=None,
-                devices=None):
+                devices=None, warmup: int | None = None):
     cfg = load_config(CONFIGS / f"{name}.yaml", [f"data.batch={batch}", f"data.seq_len={seq}", *overrides])
     mesh = parallel.make_mesh(jax.devices()[:devices] if devices else None)
     graphdef, tx, state = init_state(cfg)
@@ -65,21 +65,27 @@ def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, ov
     state, m = sampled(state, dev, step_key(0, 0))
     _block(m)
     compile_s = time.perf_counter() - t0
+    # Untimed updates first: on a GPU the first ones after compiling run slower (TSSM on one H100: 45 updates/s
+    # over updates 2-21, 54 over 22-41; docs/benchmarks.md), and a training run lives in the steady state.
+    warmup = (0 if jax.default_backend() == "cpu" else 20) if warmup is None else warmup
+    for i in range(1, warmup + 1):
+        state, m = sampled(state, dev, step_key(0, i))
+    _block(m)
     t0 = time.perf_counter()
     losses = []  # device scalars, read after the timing (a read per update would stall the device)
-    for i in range(1, steps + 1):
+    for i in range(warmup + 1, warmup + steps + 1):
         state, m = sampled(state, dev, step_key(0, i))
         losses.append(m["loss"])
     _block((state.params, m))
     dt = time.perf_counter() - t0
     if profile:  # two more updates under XLA's profiler (a Perfetto trace: per-op device time)
         with jax.profiler.trace(f"{profile}/train-{name}", create_perfetto_trace=True):
-            for i in range(steps + 1, steps + 3):
+            for i in range(warmup + steps + 1, warmup + steps + 3):
                 state, m = sampled(state, dev, step_key(0, i))
             _block((state.params, m))
     return {"bench": "train", "model": name, "device": _device(mesh.size), "devices": mesh.size, "batch": batch,
             "seq_len": seq, "updates_per_s": steps / dt, "samples_per_s": steps * batch * seq / dt,
-            "s_per_update": dt / steps, "compile_s": compile_s,
+            "s_per_update": dt / steps, "compile_s": compile_s, "warmup_updates": warmup,
             "peak_device_bytes": _peak_bytes(), "loss": float(m["loss"]), "finite": bool(m["finite"]),
             "losses": [float(x) for x in jax.device_get(losses)]}
 
@@ -153,7 +159,10 @@ def bench_decoder(name: str, batch: int, seq: int, repeats: int):
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--models", nargs="+", default=["rssm", "tssm"])
-    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--steps", type=int, default=20, help="timed training updates")
+    p.add_argument("--warmup", type=int, default=None,
+                   help="untimed training updates after compiling, before the timed ones (default: 20 on an "
+                        "accelerator, 0 on the CPU)")
     p.add_argument("--batch", type=int, default=50)
     p.add_argument("--seq", type=int, default=50)
     p.add_argument("--episodes", type=int, default=64)
@@ -183,7 +192,8 @@ def main(argv=None):
             first = None
             for n in args.devices or [None]:
                 batch = args.batch * (n or jax.device_count()) if args.weak else args.batch
-                rec = bench_train(name, args.steps, batch, args.seq, args.episodes, args.set, args.profile, n)
+                rec = bench_train(name, args.steps, batch, args.seq, args.episodes, args.set, args.profile, n,
+                                  args.warmup)
                 losses = rec.pop("losses")
                 if args.losses:
                     first = first or losses
