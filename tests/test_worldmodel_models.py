@@ -314,6 +314,20 @@ def test_relu_matches_the_library_relu():
         np.testing.assert_array_equal(g(xd, layers.relu), g(xd, jax.nn.relu))
 
 
+def test_elu_matches_the_library_elu():
+    """layers.elu (gradient from its output) gives jax.nn.elu's values, and its gradients to rounding."""
+    from worldmodel import layers
+
+    x = jnp.array([-6.0, -1.5, -0.01, -0.0, 0.0, 0.25, 3.0])
+    w = jnp.arange(7.0)
+    for dt, tol in ((jnp.float32, 1e-6), (jnp.bfloat16, 1e-2)):
+        xd = x.astype(dt)
+        np.testing.assert_array_equal(layers.elu(xd), jax.nn.elu(xd))
+        g = jax.grad(lambda v, f: jnp.sum(f(v) * w.astype(dt)), argnums=0)
+        np.testing.assert_allclose(g(xd, layers.elu).astype(jnp.float32), g(xd, jax.nn.elu).astype(jnp.float32),
+                                   rtol=tol, atol=tol)
+
+
 def test_image_config_channels():
     img = ImageConfig(inputs=("rgb", "depth", "mask"), outputs=("mask",))
     assert (img.in_channels, img.out_channels) == (5, 1)

@@ -30,7 +30,23 @@ def _relu_fwd(x):
 
 relu.defvjp(_relu_fwd, lambda y, g: (jnp.where(y > 0, g, 0).astype(g.dtype),))
 
-ACTS = {"relu": relu, "elu": jax.nn.elu}
+
+@jax.custom_vjp
+def elu(x):
+    """``jax.nn.elu`` whose gradient reads its output (exp(x) = y + 1 where x <= 0), as :func:`relu`'s does: the
+    library's form keeps the input and two masks of it besides the output (TSSM decoder on the CPU: 1.7 GB a batch
+    for its two larger layers, stacked over the pieces)."""
+    return jax.nn.elu(x)
+
+
+def _elu_fwd(x):
+    y = jax.nn.elu(x)
+    return y, y
+
+
+elu.defvjp(_elu_fwd, lambda y, g: (jnp.where(y > 0, g, g * (y + 1)).astype(g.dtype),))
+
+ACTS = {"relu": relu, "elu": elu}
 
 
 def dropout(x, rate: float, key):

@@ -24,7 +24,7 @@ from flax import nnx
 from worldmodel import dists
 from worldmodel.base import WorldModel, broadcast_context, segment_starts
 from worldmodel.config import ACTION_DIM, ModelConfig, TSSMConfig
-from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout, linear, linear_on_parts
+from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout, elu, linear, linear_on_parts
 
 
 # Imagination horizons up to this run as an unrolled loop without preallocated caches (see TSSM.imagine).
@@ -116,7 +116,7 @@ class TSSM(WorldModel):
 
     def _token(self, z_prev, a, pos):
         """Token for latents z_prev and actions a; z_prev may have batch 1 (a shared context) against a's B."""
-        x = jax.nn.elu(linear_on_parts(self.token_net, (z_prev, a)))
+        x = elu(linear_on_parts(self.token_net, (z_prev, a)))
         return x + sinusoid(pos, self.cfg.tssm.d_model).astype(x.dtype)
 
     def _layer_keys(self, key):
