@@ -7,6 +7,7 @@ episodes kept on the device and sampled inside the step, as `worldmodel train` d
     python benchmarks/worldmodel.py --models tssm --imagine-only --candidates 5000 --horizon 3
     python benchmarks/worldmodel.py --models rssm tssm --decoder-only --repeats 3   # the decoder's share
     python benchmarks/worldmodel.py --models tssm --train-only --devices 1 2 4 --weak   # batch 50 per GPU
+    python benchmarks/worldmodel.py --models rssm tssm --flops   # an update's matmul work, the matmul rate here
 
 ``--devices N ...`` trains on the first N devices for each N (data parallel, as ``worldmodel train``): strong
 scaling splits ``--batch`` over them, ``--weak`` gives each device ``--batch`` sequences.
@@ -26,6 +27,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
+from jax.extend import core as jcore  # noqa: E402
 
 from clothwm.hugepages import reexec_with_huge_pages  # noqa: E402
 from worldmodel import data as wdata  # noqa: E402
@@ -88,6 +90,51 @@ def bench_train(name: str, steps: int, batch: int, seq: int, n_episodes: int, ov
             "s_per_update": dt / steps, "compile_s": compile_s, "warmup_updates": warmup,
             "peak_device_bytes": _peak_bytes(), "loss": float(m["loss"]), "finite": bool(m["finite"]),
             "losses": [float(x) for x in jax.device_get(losses)]}
+
+
+def _matmul_flops(jaxpr, times: int = 1) -> int:
+    """Multiply-add work (2 FLOPs each) of every dot_general in ``jaxpr``, loop bodies times their trip counts."""
+    total = 0
+    for e in jaxpr.eqns:
+        if e.primitive.name == "dot_general":
+            (contract, _), _ = e.params["dimension_numbers"]
+            k = int(np.prod([e.invars[0].aval.shape[i] for i in contract]))
+            total += times * 2 * int(np.prod(e.outvars[0].aval.shape)) * k
+        trips = e.params.get("length", 1) if e.primitive.name == "scan" else 1
+        for v in e.params.values():
+            for sub in v if isinstance(v, (list, tuple)) else [v]:
+                sub = sub.jaxpr if isinstance(sub, jcore.ClosedJaxpr) else sub
+                if isinstance(sub, jcore.Jaxpr):
+                    total += _matmul_flops(sub, times * trips)
+    return total
+
+
+def bench_flops(name: str, batch: int, seq: int, overrides) -> dict:
+    """The matmul work of one training update (as traced for this backend: the CPU's convolutions are matmuls)."""
+    cfg = load_config(CONFIGS / f"{name}.yaml", [f"data.batch={batch}", f"data.seq_len={seq}", *overrides])
+    graphdef, tx, state = init_state(cfg)
+    _, sampled = make_step(graphdef, tx, cfg)
+    dev = wdata.to_steps(episodes(n=4, T=21, size=64, seed=0), cfg.model.image)
+    jaxpr = jax.make_jaxpr(sampled)(state, dev, step_key(0, 0)).jaxpr
+    return {"bench": "train_flops", "model": name, "batch": batch, "seq_len": seq, "device": _device(),
+            "matmul_gflop_per_update": _matmul_flops(jaxpr) / 1e9}
+
+
+def bench_matmul_rate(shapes=((4096, 4096, 4096), (62500, 512, 64), (2500, 1024, 3200), (5000, 600, 600)),
+                      repeats: int = 5) -> dict:
+    """float32 GFLOP/s of single jitted matmuls (median of ``repeats``): what bounds an update's matmul work."""
+    rates = {}
+    for m, k, n in shapes:
+        a, b = jnp.ones((m, k)), jnp.ones((k, n))
+        f = jax.jit(jnp.matmul)
+        f(a, b).block_until_ready()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            f(a, b).block_until_ready()
+            times.append(time.perf_counter() - t0)
+        rates[f"{m}x{k}x{n}"] = round(2 * m * k * n / float(np.median(times)) / 1e9, 1)
+    return {"bench": "matmul_rate", "device": _device(), "float32_gflop_per_s": rates}
 
 
 def curve_gap(losses, reference, window: int = 20) -> float:
@@ -176,6 +223,8 @@ def main(argv=None):
     p.add_argument("--observed", type=int, default=10)
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--no-uncached", action="store_true")
+    p.add_argument("--flops", action="store_true",
+                   help="only count an update's matmul FLOPs per model, then time float32 matmuls here")
     p.add_argument("--profile", metavar="DIR", help="also trace two training updates into DIR (jax.profiler)")
     p.add_argument("--devices", type=int, nargs="+", default=None, metavar="N",
                    help="train on the first N devices, once per N (default: all of them)")
@@ -184,6 +233,11 @@ def main(argv=None):
                    help="record every update's loss, and with several --devices the curves' largest relative gap "
                         "to the first count's (20-update moving averages; strong scaling: the same batches)")
     args = p.parse_args(argv)
+    if args.flops:
+        for name in args.models:
+            print(json.dumps(bench_flops(name, args.batch, args.seq, args.set)), flush=True)
+        print(json.dumps(bench_matmul_rate()), flush=True)
+        return 0
     for name in args.models:
         if args.decoder_only:
             print(json.dumps(bench_decoder(name, args.batch, args.seq, args.repeats)), flush=True)
