@@ -34,8 +34,8 @@ relu.defvjp(_relu_fwd, lambda y, g: (jnp.where(y > 0, g, 0).astype(g.dtype),))
 @jax.custom_vjp
 def elu(x):
     """``jax.nn.elu`` whose gradient reads its output (exp(x) = y + 1 where x <= 0), as :func:`relu`'s does: the
-    library's form keeps the input and two masks of it besides the output (TSSM decoder on the CPU: 1.7 GB a batch
-    for its two larger layers, stacked over the pieces)."""
+    library's form keeps the input and two masks of it besides the output (TSSM decoder on the CPU: ≈ 1 GB a batch
+    for its two larger layers, stacked over the pieces; a full update's peak 9.1 -> 8.2 GB)."""
     return jax.nn.elu(x)
 
 
