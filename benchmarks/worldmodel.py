@@ -123,10 +123,9 @@ def bench_flops(name: str, batch: int, seq: int, overrides) -> dict:
 def bench_matmul_rate(shapes=((4096, 4096, 4096), (62500, 512, 64), (2500, 1024, 3200), (5000, 600, 600)),
                       repeats: int = 5) -> dict:
     """float32 GFLOP/s of single jitted matmuls (median of ``repeats``): what bounds an update's matmul work."""
-    rates = {}
+    rates, f = {}, jax.jit(jnp.matmul)
     for m, k, n in shapes:
         a, b = jnp.ones((m, k)), jnp.ones((k, n))
-        f = jax.jit(jnp.matmul)
         f(a, b).block_until_ready()
         times = []
         for _ in range(repeats):

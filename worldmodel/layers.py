@@ -15,36 +15,24 @@ from flax import nnx
 
 from worldmodel.config import DecoderConfig, EncoderConfig
 
-@jax.custom_vjp
-def relu(x):
-    """``jax.nn.relu`` whose gradient reads its output, not its input: the output is kept for the next layer's
-    gradient anyway, where the library's form also keeps a mask of the input (per conv layer a second array of
-    the activation's shape stacked over the CPU decoder's pieces)."""
-    return jnp.maximum(x, 0)
+def _grad_from_output(f, grad):
+    """``f`` whose gradient ``grad(y, g)`` reads its output y, not its input. Why: the output is kept for the next
+    layer's gradient anyway, while the library's activations also keep their input or masks of it (per conv layer
+    arrays of the activation's shape, stacked over the CPU decoder's pieces: for the TSSM's ELU ≈ 1 GB a batch, a
+    full update's peak 9.1 -> 8.2 GB)."""
+    act = jax.custom_vjp(f)
+
+    def fwd(x):
+        y = f(x)
+        return y, y
+
+    act.defvjp(fwd, lambda y, g: (grad(y, g).astype(g.dtype),))
+    return act
 
 
-def _relu_fwd(x):
-    y = jnp.maximum(x, 0)
-    return y, y
-
-
-relu.defvjp(_relu_fwd, lambda y, g: (jnp.where(y > 0, g, 0).astype(g.dtype),))
-
-
-@jax.custom_vjp
-def elu(x):
-    """``jax.nn.elu`` whose gradient reads its output (exp(x) = y + 1 where x <= 0), as :func:`relu`'s does: the
-    library's form keeps the input and two masks of it besides the output (TSSM decoder on the CPU: ≈ 1 GB a batch
-    for its two larger layers, stacked over the pieces; a full update's peak 9.1 -> 8.2 GB)."""
-    return jax.nn.elu(x)
-
-
-def _elu_fwd(x):
-    y = jax.nn.elu(x)
-    return y, y
-
-
-elu.defvjp(_elu_fwd, lambda y, g: (jnp.where(y > 0, g, g * (y + 1)).astype(g.dtype),))
+relu = _grad_from_output(lambda x: jnp.maximum(x, 0), lambda y, g: jnp.where(y > 0, g, 0))
+# exp(x) = y + 1 where x <= 0; the lambda keeps custom_vjp from passing jax.nn.elu's alpha argument as well
+elu = _grad_from_output(lambda x: jax.nn.elu(x), lambda y, g: jnp.where(y > 0, g, g * (y + 1)))
 
 ACTS = {"relu": relu, "elu": elu}
 
