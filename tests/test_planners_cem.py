@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from clothwm.config import ConfigError
-from planners.cem import CEMConfig, cem, nearest_cloth_pixel, on_mask, pick_pixels
+from planners.cem import CEMConfig, cem, nearest_cloth_pixel, on_mask, pick_pixels, refit
 
 TARGET = jnp.array([-0.6, 0.6, 0.3, -0.4])  # pick off _mask()'s cloth
 
@@ -45,6 +45,23 @@ def numpy_cem(cost, key, cfg: CEMConfig, mask=None):
         elite = cand[idx[np.argsort(c[idx], kind="stable")[: cfg.elites]]]
         mean, std = elite.mean(0), elite.std(0)
     return np.clip(mean, -1, 1)
+
+
+@pytest.mark.parametrize("n_valid", [0, 3, 40, 200])
+def test_refit_takes_the_cheapest_valid_ties_by_index(n_valid):
+    """Integer costs tie often: the elites must be exactly the stable argsort's first ones among the valid."""
+    rng = np.random.default_rng(n_valid)
+    cand = rng.normal(size=(200, 2, 4)).astype(np.float32)
+    cost = rng.integers(0, 6, 200).astype(np.float32)
+    valid = np.zeros(200, bool)
+    valid[rng.permutation(200)[:n_valid]] = True
+    mean0, std0 = np.full((2, 4), 0.5, np.float32), np.full((2, 4), 2.0, np.float32)
+    mean, std = jax.jit(refit, static_argnums=3)(cand, cost, valid, 20, mean0, std0)
+    idx = np.nonzero(valid)[0]
+    elite = cand[idx[np.argsort(cost[idx], kind="stable")[:20]]]
+    want = (elite.mean(0), elite.std(0)) if n_valid else (mean0, std0)
+    np.testing.assert_allclose(mean, want[0], atol=1e-6)
+    np.testing.assert_allclose(std, want[1], atol=1e-6)
 
 
 def _mask():
