@@ -146,19 +146,14 @@ def cem(cost_fn: Callable, key, cfg: CEMConfig, mask=None, mean=None):
 
 
 def refit(cand, cost, valid, elites: int, mean, std):
-    """Mean and (biased) std of the ``elites`` cheapest valid candidates; unchanged when none is valid.
-
-    The elites are found by a threshold, not gathered by ``top_k``: a sort of the costs alone gives the
-    ``elites``-th cheapest, and candidates tied with it count by index as ``top_k``'s would (the lower first).
-    Why: on a GPU ``top_k`` sorts (cost, index) pairs, 42 µs of each CEM iteration's ≈ 630 (docs/benchmarks.md)."""
-    c = jnp.where(valid, cost, jnp.inf)
-    thr = jnp.sort(c)[elites - 1]
-    below = c < thr
-    tied = (c == thr) & jnp.isfinite(c)  # fewer valid than elites: thr is inf and all valid are below it
-    w = below | (tied & (jnp.cumsum(tied) <= elites - below.sum()))
+    """Mean and (biased) std of the ``elites`` cheapest valid candidates; unchanged when none is valid."""
+    score = jnp.where(valid, -cost, -jnp.inf)
+    top, idx = jax.lax.top_k(score, elites)
+    w = jnp.isfinite(top).astype(cand.dtype)  # an elite slot filled by an invalid candidate counts for nothing
     n = w.sum()
-    wx = w.astype(cand.dtype)[:, None, None]
-    new_mean = (wx * cand).sum(0) / jnp.maximum(n, 1)
-    new_std = jnp.sqrt((wx * (cand - new_mean) ** 2).sum(0) / jnp.maximum(n, 1))
+    x = cand[idx]
+    wx = w[:, None, None]
+    new_mean = (wx * x).sum(0) / jnp.maximum(n, 1.0)
+    new_std = jnp.sqrt((wx * (x - new_mean) ** 2).sum(0) / jnp.maximum(n, 1.0))
     ok = n > 0
     return jnp.where(ok, new_mean, mean), jnp.where(ok, new_std, std)
