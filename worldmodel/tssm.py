@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from worldmodel import dists
+from worldmodel import context_attention, dists
 from worldmodel.base import WorldModel, broadcast_context, segment_starts
 from worldmodel.config import ACTION_DIM, ModelConfig, TSSMConfig
 from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout, elu, linear, linear_on_parts
@@ -180,7 +180,8 @@ class TSSM(WorldModel):
         keys/values and to the imagined ones before it. Horizons up to ``UNROLL`` (planning: the default CEM
         horizon is 1) run as a Python loop whose caches grow by concatenation; longer ones as a scan over
         preallocated caches. Why two: at the CEM's horizon 1 the scan's zero-filled (B, K, heads, head_dim) caches
-        and their updates are pure overhead (docs/benchmarks.md, planners)."""
+        and their updates are pure overhead (docs/benchmarks.md, planners). In the loop, candidates that share
+        one context attend through :mod:`worldmodel.context_attention` (a fused kernel on CUDA GPUs)."""
         t = self.cfg.tssm
         B, K = actions.shape[:2]
         shared = context["k"].shape[0] == 1 and B != 1  # broadcast the observed history lazily
@@ -211,12 +212,12 @@ class TSSM(WorldModel):
             return (attn + ein("bht,bthd->bhd", p_new, vn)).astype(vn.dtype)
 
         def step(z, a, eps, i, store):
-            """One imagined step; ``store(li, k, v)`` adds the step's key/value to layer li's cache and returns
-            (keys, values, which of them are visible)."""
+            """One imagined step; ``store(li, q, k, v)`` adds the step's key/value to layer li's cache and returns
+            the attention output for the step's queries q."""
             x = self._token(z, a, pos0 + i)
             for li, blk in enumerate(self.blocks):
                 q, k, v = blk.qkv(x)  # (B, H, Dh)
-                x = blk.finish(x, attend(li, q, *store(li, k, v)), None)
+                x = blk.finish(x, store(li, q, k, v), None)
             prior = self._stats(self.prior_net(x))
             z = dists.sample_with(prior, eps)
             return z, {"deter": x, "stoch": z, **prior}
@@ -225,10 +226,13 @@ class TSSM(WorldModel):
         if K <= UNROLL:
             keys, values = [[] for _ in self.blocks], [[] for _ in self.blocks]
 
-            def grow(li, k, v):
+            def grow(li, q, k, v):
                 keys[li].append(k)
                 values[li].append(v)
-                return jnp.stack(keys[li], 1), jnp.stack(values[li], 1), jnp.ones(len(keys[li]), bool)
+                if shared:  # the planner's case: one fused kernel on a CUDA GPU
+                    return context_attention.attention(q, keys[li], values[li], ck[0, li], cv[0, li], valid[0],
+                                                       scale)
+                return attend(li, q, jnp.stack(keys[li], 1), jnp.stack(values[li], 1), jnp.ones(len(keys[li]), bool))
 
             z, out = z0, []
             for i in range(K):
@@ -243,9 +247,9 @@ class TSSM(WorldModel):
             a, e, i = xs
             nk, nv = list(nk), list(nv)
 
-            def write(li, k, v):
+            def write(li, q, k, v):
                 nk[li], nv[li] = nk[li].at[:, i].set(k), nv[li].at[:, i].set(v)
-                return nk[li], nv[li], slots <= i
+                return attend(li, q, nk[li], nv[li], slots <= i)
 
             z, o = step(z, a, e, i, write)
             return (z, tuple(nk), tuple(nv)), o

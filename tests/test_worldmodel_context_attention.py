@@ -1,0 +1,64 @@
+"""The candidates' shared-context attention: the fused kernel (Pallas, interpret mode here) equals the XLA form."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from worldmodel import context_attention as ca
+from worldmodel.config import load_config
+from worldmodel.models import build_model
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "worldmodel"
+
+
+def _arrays(n, t, dtype, own=2, heads=2, dim=16):
+    ks = iter(jax.random.split(jax.random.key(0), 3 + 2 * own))
+    draw = lambda *shape: jax.random.normal(next(ks), shape).astype(dtype)  # noqa: E731
+    q = draw(n, heads, dim)
+    keys = [draw(n, heads, dim) for _ in range(own)]
+    values = [draw(n, heads, dim) for _ in range(own)]
+    return q, keys, values, draw(t, heads, dim), draw(t, heads, dim)
+
+
+@pytest.mark.parametrize("dtype,own", [(jnp.float32, 1), (jnp.float32, 2), (jnp.bfloat16, 1)])
+def test_kernel_equals_xla(dtype, own):
+    # 150 candidates: the last tile of 64 is partial; context steps 0-8 hidden (an earlier episode's)
+    q, keys, values, ck, cv = _arrays(150, 21, dtype, own)
+    valid = jnp.arange(21) >= 9
+    want = ca.xla(q, keys, values, ck, cv, valid, 0.25)
+    got = ca.fused(q, keys, values, ck, cv, valid, 0.25, interpret=True)
+    assert got.dtype == want.dtype == dtype
+    np.testing.assert_allclose(np.asarray(got, np.float32), np.asarray(want, np.float32), atol=1e-5)
+    # and it is attention: hiding the context leaves each candidate's own value (one own step)
+    alone = ca.fused(q, keys[:1], values[:1], ck, cv, jnp.zeros(21, bool), 0.25, interpret=True)
+    np.testing.assert_allclose(np.asarray(alone, np.float32), np.asarray(values[0], np.float32), atol=1e-6)
+
+
+def test_kernel_under_vmap_equals_xla():
+    """The planner vmaps over envs, each with its own context."""
+    q, keys, values, ck, cv = _arrays(70, 5, jnp.float32, own=1)
+    qs, cks, cvs = jnp.stack([q, -q, 2 * q]), jnp.stack([ck, ck, -ck]), jnp.stack([cv, 3 * cv, cv])
+    valid = jnp.array([[1, 1, 1, 1, 1], [0, 0, 1, 1, 1], [0, 0, 0, 0, 0]], bool)
+    run = lambda f: jax.vmap(lambda q, ck, cv, m: f(q, keys, values, ck, cv, m, 0.5))(qs, cks, cvs, valid)  # noqa
+    np.testing.assert_allclose(run(lambda *a: ca.fused(*a, interpret=True)), run(ca.xla), atol=1e-5)
+
+
+def test_tssm_candidates_through_the_kernel_match_one_by_one(monkeypatch):
+    """The TSSM's planning path with the kernel (forced here, as on a GPU) equals imagining each candidate alone
+    (no shared context: the XLA attention over the broadcast history)."""
+    monkeypatch.setattr(ca, "attention", lambda *a: ca.fused(*a, interpret=True))
+    model = build_model(load_config(CONFIGS / "tssm-tiny.yaml").model, seed=1)
+    k1, k2 = jax.random.split(jax.random.key(0))
+    images = jax.random.uniform(k1, (1, 6, 64, 64, 3)) - 0.5
+    actions = jax.random.uniform(k2, (1, 6, 4), minval=-1, maxval=1)
+    _, ctx = model.observe(images, actions, jnp.zeros((1, 6), bool).at[:, 2].set(True))
+    cands = jax.random.uniform(jax.random.key(3), (5, 2, 4), minval=-1, maxval=1)
+    many = model.imagine(ctx, cands)
+    for j in range(5):
+        one = model.imagine(ctx, cands[j:j + 1])
+        jax.tree.map(lambda x, y: np.testing.assert_allclose(x[j:j + 1], y, atol=1e-5), many, one)
