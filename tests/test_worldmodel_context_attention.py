@@ -16,32 +16,32 @@ from worldmodel.models import build_model
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "worldmodel"
 
 
-def _arrays(n, t, dtype, own=2, heads=2, dim=16):
-    ks = iter(jax.random.split(jax.random.key(0), 3 + 2 * own))
+def _arrays(n, t, dtype, earlier=1, heads=2, dim=16):
+    """This step's (n, 3, heads, dim) queries/keys/values, ``earlier`` steps' keys and values, a context."""
+    ks = iter(jax.random.split(jax.random.key(0), 3 + 2 * earlier))
     draw = lambda *shape: jax.random.normal(next(ks), shape).astype(dtype)  # noqa: E731
-    q = draw(n, heads, dim)
-    keys = [draw(n, heads, dim) for _ in range(own)]
-    values = [draw(n, heads, dim) for _ in range(own)]
-    return q, keys, values, draw(t, heads, dim), draw(t, heads, dim)
+    keys = [draw(n, heads, dim) for _ in range(earlier)]
+    values = [draw(n, heads, dim) for _ in range(earlier)]
+    return draw(n, 3, heads, dim), keys, values, draw(t, heads, dim), draw(t, heads, dim)
 
 
-@pytest.mark.parametrize("dtype,own", [(jnp.float32, 1), (jnp.float32, 2), (jnp.bfloat16, 1)])
-def test_kernel_equals_xla(dtype, own):
-    # 150 candidates: the last tile of 64 is partial; context steps 0-8 hidden (an earlier episode's)
-    q, keys, values, ck, cv = _arrays(150, 21, dtype, own)
+@pytest.mark.parametrize("dtype,earlier", [(jnp.float32, 0), (jnp.float32, 2), (jnp.bfloat16, 0)])
+def test_kernel_equals_xla(dtype, earlier):
+    # 150 candidates: the last tile of 64 is partial; 21 context steps (a block of 32), 0-8 hidden
+    qkv, keys, values, ck, cv = _arrays(150, 21, dtype, earlier)
     valid = jnp.arange(21) >= 9
-    want = ca.xla(q, keys, values, ck, cv, valid, 0.25)
-    got = ca.fused(q, keys, values, ck, cv, valid, 0.25, interpret=True)
+    want = ca.xla(qkv, keys, values, ck, cv, valid, 0.25)
+    got = ca.fused(qkv, keys, values, ck, cv, valid, 0.25, interpret=True)
     assert got.dtype == want.dtype == dtype
     np.testing.assert_allclose(np.asarray(got, np.float32), np.asarray(want, np.float32), atol=1e-5)
-    # and it is attention: hiding the context leaves each candidate's own value (one own step)
-    alone = ca.fused(q, keys[:1], values[:1], ck, cv, jnp.zeros(21, bool), 0.25, interpret=True)
-    np.testing.assert_allclose(np.asarray(alone, np.float32), np.asarray(values[0], np.float32), atol=1e-6)
+    # and it is attention: with the context hidden and no earlier step, each candidate gets its own value
+    alone = ca.fused(qkv, [], [], ck, cv, jnp.zeros(21, bool), 0.25, interpret=True)
+    np.testing.assert_allclose(np.asarray(alone, np.float32), np.asarray(qkv[:, 2], np.float32), atol=1e-6)
 
 
 def test_kernel_under_vmap_equals_xla():
     """The planner vmaps over envs, each with its own context."""
-    q, keys, values, ck, cv = _arrays(70, 5, jnp.float32, own=1)
+    q, keys, values, ck, cv = _arrays(70, 5, jnp.float32)
     qs, cks, cvs = jnp.stack([q, -q, 2 * q]), jnp.stack([ck, ck, -ck]), jnp.stack([cv, 3 * cv, cv])
     valid = jnp.array([[1, 1, 1, 1, 1], [0, 0, 1, 1, 1], [0, 0, 0, 0, 0]], bool)
     run = lambda f: jax.vmap(lambda q, ck, cv, m: f(q, keys, values, ck, cv, m, 0.5))(qs, cks, cvs, valid)  # noqa
@@ -51,7 +51,7 @@ def test_kernel_under_vmap_equals_xla():
 def test_tssm_candidates_through_the_kernel_match_one_by_one(monkeypatch):
     """The TSSM's planning path with the kernel (forced here, as on a GPU) equals imagining each candidate alone
     (no shared context: the XLA attention over the broadcast history)."""
-    monkeypatch.setattr(ca, "attention", lambda *a: ca.fused(*a, interpret=True))
+    monkeypatch.setattr(ca, "INTERPRET", True)
     model = build_model(load_config(CONFIGS / "tssm-tiny.yaml").model, seed=1)
     k1, k2 = jax.random.split(jax.random.key(0))
     images = jax.random.uniform(k1, (1, 6, 64, 64, 3)) - 0.5

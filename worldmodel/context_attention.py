@@ -20,11 +20,16 @@ from jax.experimental.pallas import triton as pltriton
 
 # Candidates per kernel program (one program per tile and head); a power of two, as Triton's blocks must be.
 TILE = 64
+# Tests set this to run the kernel in Pallas' interpret mode on any platform.
+INTERPRET = False
 
 
-def xla(q, keys, values, ck, cv, valid, scale: float):
-    """q (N, H, D); keys, values: the candidates' own imagined steps so far, each (N, H, D); ck, cv (T, H, D) the
-    shared context, valid (T,) which of its steps are visible. Returns (N, H, D) in q's dtype."""
+def xla(qkv, keys, values, ck, cv, valid, scale: float):
+    """qkv (N, 3, H, D): the candidates' queries, keys and values at this step; keys, values: their earlier
+    imagined steps', each (N, H, D); ck, cv (T, H, D) the shared context, valid (T,) which of its steps are
+    visible. Returns (N, H, D) in qkv's dtype."""
+    q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
+    keys, values = list(keys) + [k], list(values) + [v]
     ein = functools.partial(jnp.einsum, preferred_element_type=jnp.float32)
     s_ctx = jnp.where(valid[None, None], ein("nhd,thd->nht", q, ck), -1e30)
     s_own = jnp.stack([ein("nhd,nhd->nh", q, k) for k in keys], -1)
@@ -36,17 +41,19 @@ def xla(q, keys, values, ck, cv, valid, scale: float):
     return out.astype(q.dtype)
 
 
-def _kernel(*refs, n_own: int, n: int, scale: float):
-    q_ref, ck_ref, cv_ref, valid_ref = refs[:4]
-    own_k, own_v, o_ref = refs[4:4 + n_own], refs[4 + n_own:4 + 2 * n_own], refs[-1]
-    rows = pl.program_id(0) * TILE + jnp.arange(TILE)
-    live = (rows < n)[:, None]  # the last tile runs past the candidates: masked loads and stores
-    q = pltriton.load(q_ref, mask=live, other=0.0)
-    s_ctx = pltriton.dot(q, ck_ref[...].T)  # (TILE, T) float32
-    s_ctx = jnp.where(valid_ref[...][None, :] > 0, s_ctx, -1e30) * scale
+def _kernel(*refs, n_earlier: int, n: int, t: int, scale: float):
+    q_ref, k_ref, v_ref, ck_ref, cv_ref, valid_ref = refs[:6]
+    own_k = (k_ref,) + refs[6:6 + n_earlier]
+    own_v = (v_ref,) + refs[6 + n_earlier:6 + 2 * n_earlier]
+    o_ref = refs[-1]
+    live = (pl.program_id(0) * TILE + jnp.arange(TILE) < n)[:, None]  # the last tile runs past the candidates
+    steps = jnp.arange(ck_ref.shape[0]) < t  # the context's block runs past its t steps
+    load = functools.partial(pltriton.load, other=0)
+    q = load(q_ref, mask=live)
+    s_ctx = pltriton.dot(q, load(ck_ref, mask=steps[:, None]).T)  # (TILE, T) float32
+    s_ctx = jnp.where((load(valid_ref, mask=steps) > 0)[None, :], s_ctx, -1e30) * scale
     qf = q.astype(jnp.float32)
-    s_own = [jnp.sum(qf * pltriton.load(k, mask=live, other=0.0).astype(jnp.float32), axis=1) * scale
-             for k in own_k]
+    s_own = [jnp.sum(qf * load(k, mask=live).astype(jnp.float32), axis=1) * scale for k in own_k]
     m = jnp.max(s_ctx, axis=1)
     for s in s_own:
         m = jnp.maximum(m, s)
@@ -56,39 +63,41 @@ def _kernel(*refs, n_own: int, n: int, scale: float):
     for e in e_own:
         total = total + e
     p_ctx = (e_ctx / total[:, None]).astype(q.dtype)
-    out = pltriton.dot(p_ctx, cv_ref[...])  # (TILE, D) float32
+    out = pltriton.dot(p_ctx, load(cv_ref, mask=steps[:, None]))  # (TILE, D) float32
     for e, v in zip(e_own, own_v):
         p = (e / total).astype(q.dtype).astype(jnp.float32)
-        out = out + p[:, None] * pltriton.load(v, mask=live, other=0.0).astype(jnp.float32)
+        out = out + p[:, None] * load(v, mask=live).astype(jnp.float32)
     pltriton.store(o_ref, out.astype(o_ref.dtype), mask=live)
 
 
-def fused(q, keys, values, ck, cv, valid, scale: float, interpret: bool = False):
-    """:func:`xla` as one Pallas kernel (Triton on a CUDA GPU; ``interpret`` runs it anywhere, for tests)."""
-    N, H, D = q.shape
+def fused(qkv, keys, values, ck, cv, valid, scale: float, interpret: bool = False):
+    """:func:`xla` as one Pallas kernel (Triton on a CUDA GPU; ``interpret`` runs it anywhere, for tests).
+    It reads q, k and v out of the one qkv array: separate operands would each be a copy of XLA's slice."""
+    N, _, H, D = qkv.shape
     T = ck.shape[0]
-    t_pad = max(16, 1 << (T - 1).bit_length())  # a power of two, >= 16 for Triton's dot
-    pad = [(0, t_pad - T), (0, 0), (0, 0)]
-    ck, cv = jnp.pad(ck.astype(q.dtype), pad), jnp.pad(cv.astype(q.dtype), pad)
-    valid = jnp.pad(valid.astype(jnp.int32), (0, t_pad - T))
+    t_blk = max(16, 1 << (T - 1).bit_length())  # a power of two, >= 16 for Triton's dot
+    part = lambda j: pl.BlockSpec((TILE, None, None, D), lambda i, h: (i, j, h, 0))  # noqa: E731
     tile = pl.BlockSpec((TILE, None, D), lambda i, h: (i, h, 0))
-    ctx = pl.BlockSpec((t_pad, None, D), lambda i, h: (0, h, 0))
-    n_own = len(keys)
+    ctx = pl.BlockSpec((t_blk, None, D), lambda i, h: (0, h, 0))
+    n_earlier = len(keys)
     return pl.pallas_call(
-        functools.partial(_kernel, n_own=n_own, n=N, scale=scale),
-        out_shape=jax.ShapeDtypeStruct(q.shape, q.dtype),
+        functools.partial(_kernel, n_earlier=n_earlier, n=N, t=T, scale=scale),
+        out_shape=jax.ShapeDtypeStruct((N, H, D), qkv.dtype),
         grid=(pl.cdiv(N, TILE), H),
-        in_specs=[tile, ctx, ctx, pl.BlockSpec((t_pad,), lambda i, h: (0,))] + [tile] * (2 * n_own),
+        in_specs=[part(0), part(1), part(2), ctx, ctx, pl.BlockSpec((t_blk,), lambda i, h: (0,))]
+        + [tile] * (2 * n_earlier),
         out_specs=tile,
         compiler_params=pltriton.CompilerParams(num_warps=4, num_stages=1),
         interpret=interpret,
         name="context_attention",
-    )(q, ck, cv, valid, *keys, *values)
+    )(qkv, qkv, qkv, ck.astype(qkv.dtype), cv.astype(qkv.dtype), valid.astype(jnp.int32), *keys, *values)
 
 
-def attention(q, keys, values, ck, cv, valid, scale: float):
+def attention(qkv, keys, values, ck, cv, valid, scale: float):
     """The fused kernel on CUDA GPUs, the XLA form elsewhere (chosen when the program is lowered)."""
-    args = (q, tuple(keys), tuple(values), ck, cv, valid)
-    plain = lambda q, k, v, ck, cv, m: xla(q, k, v, ck, cv, m, scale)  # noqa: E731
-    kernel = lambda q, k, v, ck, cv, m: fused(q, k, v, ck, cv, m, scale)  # noqa: E731
+    if INTERPRET:
+        return fused(qkv, keys, values, ck, cv, valid, scale, interpret=True)
+    args = (qkv, tuple(keys), tuple(values), ck, cv, valid)
+    plain = lambda *a: xla(*a, scale)  # noqa: E731
+    kernel = lambda *a: fused(*a, scale)  # noqa: E731
     return jax.lax.platform_dependent(*args, cuda=kernel, default=plain)

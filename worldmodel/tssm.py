@@ -24,7 +24,7 @@ from flax import nnx
 from worldmodel import context_attention, dists
 from worldmodel.base import WorldModel, broadcast_context, segment_starts
 from worldmodel.config import ACTION_DIM, ModelConfig, TSSMConfig
-from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout, elu, linear, linear_on_parts
+from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout, elu, linear, linear_concat, linear_on_parts
 
 
 # Imagination horizons up to this run as an unrolled loop without preallocated caches (see TSSM.imagine).
@@ -62,6 +62,11 @@ class Block(nnx.Module):
         xn = self.ln_attn(x)
         shape = x.shape[:-1] + (self.cfg.heads, self.cfg.head_dim)
         return tuple(lin(xn).reshape(shape) for lin in (self.q, self.k, self.v))
+
+    def qkv_stacked(self, x):
+        """q, k and v as one (..., 3, heads, head_dim) array from one matmul."""
+        shape = x.shape[:-1] + (3, self.cfg.heads, self.cfg.head_dim)
+        return linear_concat((self.q, self.k, self.v), self.ln_attn(x)).reshape(shape)
 
     def finish(self, x, attn, keys):
         """Residual updates after attention values ``attn`` (..., heads, head_dim) were computed."""
@@ -211,13 +216,12 @@ class TSSM(WorldModel):
                 attn = ein("bht,bthd->bhd", p_ctx, cv[:, li])
             return (attn + ein("bht,bthd->bhd", p_new, vn)).astype(vn.dtype)
 
-        def step(z, a, eps, i, store):
-            """One imagined step; ``store(li, q, k, v)`` adds the step's key/value to layer li's cache and returns
-            the attention output for the step's queries q."""
+        def step(z, a, eps, i, attend_step):
+            """One imagined step; ``attend_step(li, x)`` adds the step's key/value at layer li to its cache and
+            returns the attention output of the step's queries."""
             x = self._token(z, a, pos0 + i)
             for li, blk in enumerate(self.blocks):
-                q, k, v = blk.qkv(x)  # (B, H, Dh)
-                x = blk.finish(x, store(li, q, k, v), None)
+                x = blk.finish(x, attend_step(li, x), None)
             prior = self._stats(self.prior_net(x))
             z = dists.sample_with(prior, eps)
             return z, {"deter": x, "stoch": z, **prior}
@@ -226,13 +230,20 @@ class TSSM(WorldModel):
         if K <= UNROLL:
             keys, values = [[] for _ in self.blocks], [[] for _ in self.blocks]
 
-            def grow(li, q, k, v):
+            def grow(li, x):
+                blk = self.blocks[li]
+                if shared:  # the planner's case: one fused kernel on a CUDA GPU
+                    qkv = blk.qkv_stacked(x)  # (B, 3, H, Dh)
+                    out = context_attention.attention(qkv, keys[li], values[li], ck[0, li], cv[0, li], valid[0],
+                                                      scale)
+                    k, v = qkv[:, 1], qkv[:, 2]
+                else:
+                    q, k, v = blk.qkv(x)  # (B, H, Dh)
+                    out = attend(li, q, jnp.stack(keys[li] + [k], 1), jnp.stack(values[li] + [v], 1),
+                                 jnp.ones(len(keys[li]) + 1, bool))
                 keys[li].append(k)
                 values[li].append(v)
-                if shared:  # the planner's case: one fused kernel on a CUDA GPU
-                    return context_attention.attention(q, keys[li], values[li], ck[0, li], cv[0, li], valid[0],
-                                                       scale)
-                return attend(li, q, jnp.stack(keys[li], 1), jnp.stack(values[li], 1), jnp.ones(len(keys[li]), bool))
+                return out
 
             z, out = z0, []
             for i in range(K):
@@ -247,7 +258,8 @@ class TSSM(WorldModel):
             a, e, i = xs
             nk, nv = list(nk), list(nv)
 
-            def write(li, q, k, v):
+            def write(li, x):
+                q, k, v = self.blocks[li].qkv(x)
                 nk[li], nv[li] = nk[li].at[:, i].set(k), nv[li].at[:, i].set(v)
                 return attend(li, q, nk[li], nv[li], slots <= i)
 

@@ -3,7 +3,8 @@
 # bfloat16 compute) with float32 and with bfloat16 activations (model.activation_dtype), at ENVS envs (default
 # "1 40"), in one call so the two compare. JSON lines go to $OUT/planners.jsonl; PROFILE=1 also traces each
 # (tools/trace_summary.py reads the traces). For what the precision does to the plans: tools/plan_precision.py.
-# BASE=REV also runs revision REV's tree (git archive), alternating with this one for ROUNDS rounds (default 1);
+# BASE=REV (or a directory holding a tree) also runs revision REV's tree (git archive), alternating with this one
+# for ROUNDS rounds (default 1);
 # its rows go to $OUT/planners_base.jsonl; both trees are timed by this tree's benchmarks/planners.py.
 # XLA_FLAGS is passed on and recorded in each row, e.g. (Triton GEMMs, which may fuse the LayerNorms into them):
 #   XLA_FLAGS=--xla_gpu_triton_gemm_any=true ACTIVATIONS=bfloat16 ENVS=1 bash tools/gpu/planprec.sh
@@ -12,10 +13,12 @@ export PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/planprec}; mkdir -p "$OUT"
 prof=(); [ "${PROFILE:-0}" = 1 ] && prof=(--profile /tmp/prof)
 trees=("$PWD:planners")
-if [ -n "${BASE:-}" ]; then
+if [ -d "${BASE:-}" ]; then  # a tree carried along (the machine's copy of .git may lack this session's commits)
+  cp -r "$BASE" /tmp/base_tree && trees+=("/tmp/base_tree:planners_base")
+elif [ -n "${BASE:-}" ]; then
   rm -rf /tmp/base_tree && mkdir -p /tmp/base_tree && git archive "$BASE" | tar x -C /tmp/base_tree && trees+=("/tmp/base_tree:planners_base")
-  cp benchmarks/planners.py /tmp/base_tree/benchmarks/
 fi
+[ -n "${BASE:-}" ] && cp benchmarks/planners.py /tmp/base_tree/benchmarks/
 for _ in $(seq "${ROUNDS:-1}"); do
   for tree in "${trees[@]}"; do
     for act in ${ACTIVATIONS:-float32 bfloat16}; do
