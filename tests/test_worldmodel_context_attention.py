@@ -30,7 +30,7 @@ def test_kernel_equals_xla(dtype, earlier):
     # 150 candidates: the last tile of 64 is partial; 21 context steps (a block of 32), 0-8 hidden
     qkv, keys, values, ck, cv = _arrays(150, 21, dtype, earlier)
     valid = jnp.arange(21) >= 9
-    want = ca.xla(qkv, keys, values, ck, cv, valid, 0.25)
+    want = ca.xla(qkv[:, 0], keys + [qkv[:, 1]], values + [qkv[:, 2]], ck, cv, valid, 0.25)
     got = ca.fused(qkv, keys, values, ck, cv, valid, 0.25, interpret=True)
     assert got.dtype == want.dtype == dtype
     np.testing.assert_allclose(np.asarray(got, np.float32), np.asarray(want, np.float32), atol=1e-5)
@@ -44,8 +44,12 @@ def test_kernel_under_vmap_equals_xla():
     q, keys, values, ck, cv = _arrays(70, 5, jnp.float32)
     qs, cks, cvs = jnp.stack([q, -q, 2 * q]), jnp.stack([ck, ck, -ck]), jnp.stack([cv, 3 * cv, cv])
     valid = jnp.array([[1, 1, 1, 1, 1], [0, 0, 1, 1, 1], [0, 0, 0, 0, 0]], bool)
-    run = lambda f: jax.vmap(lambda q, ck, cv, m: f(q, keys, values, ck, cv, m, 0.5))(qs, cks, cvs, valid)  # noqa
-    np.testing.assert_allclose(run(lambda *a: ca.fused(*a, interpret=True)), run(ca.xla), atol=1e-5)
+    def run(f):
+        return jax.vmap(lambda q, ck, cv, m: f(q, ck, cv, m))(qs, cks, cvs, valid)
+
+    got = run(lambda q, ck, cv, m: ca.fused(q, keys, values, ck, cv, m, 0.5, interpret=True))
+    want = run(lambda q, ck, cv, m: ca.xla(q[:, 0], keys + [q[:, 1]], values + [q[:, 2]], ck, cv, m, 0.5))
+    np.testing.assert_allclose(got, want, atol=1e-5)
 
 
 def test_tssm_candidates_through_the_kernel_match_one_by_one(monkeypatch):

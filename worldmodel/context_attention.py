@@ -24,12 +24,10 @@ TILE = 64
 INTERPRET = False
 
 
-def xla(qkv, keys, values, ck, cv, valid, scale: float):
-    """qkv (N, 3, H, D): the candidates' queries, keys and values at this step; keys, values: their earlier
-    imagined steps', each (N, H, D); ck, cv (T, H, D) the shared context, valid (T,) which of its steps are
-    visible. Returns (N, H, D) in qkv's dtype."""
-    q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
-    keys, values = list(keys) + [k], list(values) + [v]
+def xla(q, keys, values, ck, cv, valid, scale: float):
+    """q (N, H, D) the candidates' queries; keys, values: their imagined steps' so far, this one last, each
+    (N, H, D); ck, cv (T, H, D) the shared context, valid (T,) which of its steps are visible. Returns (N, H, D)
+    in q's dtype."""
     ein = functools.partial(jnp.einsum, preferred_element_type=jnp.float32)
     s_ctx = jnp.where(valid[None, None], ein("nhd,thd->nht", q, ck), -1e30)
     s_own = jnp.stack([ein("nhd,nhd->nh", q, k) for k in keys], -1)
@@ -71,8 +69,9 @@ def _kernel(*refs, n_earlier: int, n: int, t: int, scale: float):
 
 
 def fused(qkv, keys, values, ck, cv, valid, scale: float, interpret: bool = False):
-    """:func:`xla` as one Pallas kernel (Triton on a CUDA GPU; ``interpret`` runs it anywhere, for tests).
-    It reads q, k and v out of the one qkv array: separate operands would each be a copy of XLA's slice."""
+    """:func:`xla` as one Pallas kernel (Triton on a CUDA GPU; ``interpret`` runs it anywhere, for tests), with
+    this step's queries, keys and values as one (N, 3, H, D) array and ``keys``, ``values`` the earlier steps'.
+    One array, not three: separate operands would each be a copy of XLA's slice of the projection's output."""
     N, _, H, D = qkv.shape
     T = ck.shape[0]
     t_blk = max(16, 1 << (T - 1).bit_length())  # a power of two, >= 16 for Triton's dot
@@ -93,11 +92,22 @@ def fused(qkv, keys, values, ck, cv, valid, scale: float, interpret: bool = Fals
     )(qkv, qkv, qkv, ck.astype(qkv.dtype), cv.astype(qkv.dtype), valid.astype(jnp.int32), *keys, *values)
 
 
-def attention(qkv, keys, values, ck, cv, valid, scale: float):
-    """The fused kernel on CUDA GPUs, the XLA form elsewhere (chosen when the program is lowered)."""
+def attention(project, project_stacked, x, keys, values, ck, cv, valid, scale: float):
+    """This step's attention output and its keys and values, (N, H, D) each, from the candidates' layer input x:
+    the fused kernel on CUDA GPUs, the XLA form elsewhere (chosen when the program is lowered). ``project(x)``
+    gives q, k, v; ``project_stacked(x)`` the same as one (N, 3, H, D) array (one matmul), which the kernel
+    reads; the XLA form keeps three matmuls, the stacked one was slower on the CPU (a TSSM CEM step of
+    5000 x 10: 10.0-11.5 against 9.4-10.6 s)."""
+
+    def plain(x, keys, values, ck, cv, valid):
+        q, k, v = project(x)
+        return xla(q, list(keys) + [k], list(values) + [v], ck, cv, valid, scale), k, v
+
+    def kernel(x, keys, values, ck, cv, valid):
+        qkv = project_stacked(x)
+        return fused(qkv, keys, values, ck, cv, valid, scale, interpret=INTERPRET), qkv[:, 1], qkv[:, 2]
+
+    args = (x, tuple(keys), tuple(values), ck, cv, valid)
     if INTERPRET:
-        return fused(qkv, keys, values, ck, cv, valid, scale, interpret=True)
-    args = (qkv, tuple(keys), tuple(values), ck, cv, valid)
-    plain = lambda *a: xla(*a, scale)  # noqa: E731
-    kernel = lambda *a: fused(*a, scale)  # noqa: E731
+        return kernel(*args)
     return jax.lax.platform_dependent(*args, cuda=kernel, default=plain)

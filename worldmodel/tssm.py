@@ -233,10 +233,8 @@ class TSSM(WorldModel):
             def grow(li, x):
                 blk = self.blocks[li]
                 if shared:  # the planner's case: one fused kernel on a CUDA GPU
-                    qkv = blk.qkv_stacked(x)  # (B, 3, H, Dh)
-                    out = context_attention.attention(qkv, keys[li], values[li], ck[0, li], cv[0, li], valid[0],
-                                                      scale)
-                    k, v = qkv[:, 1], qkv[:, 2]
+                    out, k, v = context_attention.attention(blk.qkv, blk.qkv_stacked, x, keys[li], values[li],
+                                                            ck[0, li], cv[0, li], valid[0], scale)
                 else:
                     q, k, v = blk.qkv(x)  # (B, H, Dh)
                     out = attend(li, q, jnp.stack(keys[li] + [k], 1), jnp.stack(values[li] + [v], 1),
