@@ -4,8 +4,8 @@
 # "1 40"), in one call so the two compare. JSON lines go to $OUT/planners.jsonl; PROFILE=1 also traces each
 # (tools/trace_summary.py reads the traces). For what the precision does to the plans: tools/plan_precision.py.
 # BASE=REV (or a directory holding a tree) also runs revision REV's tree (git archive), alternating with this one
-# for ROUNDS rounds (default 1);
-# its rows go to $OUT/planners_base.jsonl; both trees are timed by this tree's benchmarks/planners.py.
+# for ROUNDS rounds (default 1); its rows go to $OUT/planners_base.jsonl; both trees are timed by this tree's
+# benchmarks/planners.py. A carried tree: `git archive REV | tar x -C .gpu/base` here, carry ".gpu/base" too.
 # XLA_FLAGS is passed on and recorded in each row, e.g. (Triton GEMMs, which may fuse the LayerNorms into them):
 #   XLA_FLAGS=--xla_gpu_triton_gemm_any=true ACTIVATIONS=bfloat16 ENVS=1 bash tools/gpu/planprec.sh
 set -uo pipefail
