@@ -44,6 +44,7 @@ def test_kernel_under_vmap_equals_xla():
     q, keys, values, ck, cv = _arrays(70, 5, jnp.float32)
     qs, cks, cvs = jnp.stack([q, -q, 2 * q]), jnp.stack([ck, ck, -ck]), jnp.stack([cv, 3 * cv, cv])
     valid = jnp.array([[1, 1, 1, 1, 1], [0, 0, 1, 1, 1], [0, 0, 0, 0, 0]], bool)
+
     def run(f):
         return jax.vmap(lambda q, ck, cv, m: f(q, ck, cv, m))(qs, cks, cvs, valid)
 
