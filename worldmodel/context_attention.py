@@ -6,7 +6,8 @@ transformer layer (two batched matmuls against the context, the own-key scores, 
 reductions, a split, the weighted sum) over the candidates' (N, heads, head_dim) arrays. On a CUDA GPU one Pallas
 (Triton) kernel does it all per tile of candidates and head, reading q, k, v once and writing the result once
 (docs/benchmarks.md, planners). Both forms compute the same function; the kernel is tested against the XLA form
-in Pallas' interpret mode on the CPU.
+in Pallas' interpret mode on the CPU. The kernel has no gradient: it serves planning, where nothing is
+differentiated (training attends through ``TSSM.transformer``).
 """
 
 from __future__ import annotations
