@@ -25,12 +25,18 @@ def _arrays(n, t, dtype, earlier=1, heads=2, dim=16):
     return draw(n, 3, heads, dim), keys, values, draw(t, heads, dim), draw(t, heads, dim)
 
 
+def _xla(qkv, keys, values, ck, cv, valid, scale):
+    """The XLA form for the kernel's arguments: all steps visible, this one last."""
+    kn, vn = jnp.stack(keys + [qkv[:, 1]], 1), jnp.stack(values + [qkv[:, 2]], 1)
+    return ca.xla(qkv[:, 0], kn, vn, jnp.ones(kn.shape[1], bool), ck, cv, valid, scale)
+
+
 @pytest.mark.parametrize("dtype,earlier", [(jnp.float32, 0), (jnp.float32, 2), (jnp.bfloat16, 0)])
 def test_kernel_equals_xla(dtype, earlier):
     # 150 candidates: the last tile of 64 is partial; 21 context steps (a block of 32), 0-8 hidden
     qkv, keys, values, ck, cv = _arrays(150, 21, dtype, earlier)
     valid = jnp.arange(21) >= 9
-    want = ca.xla(qkv[:, 0], keys + [qkv[:, 1]], values + [qkv[:, 2]], ck, cv, valid, 0.25)
+    want = _xla(qkv, keys, values, ck, cv, valid, 0.25)
     got = ca.fused(qkv, keys, values, ck, cv, valid, 0.25, interpret=True)
     assert got.dtype == want.dtype == dtype
     np.testing.assert_allclose(np.asarray(got, np.float32), np.asarray(want, np.float32), atol=1e-5)
@@ -49,7 +55,7 @@ def test_kernel_under_vmap_equals_xla():
         return jax.vmap(lambda q, ck, cv, m: f(q, ck, cv, m))(qs, cks, cvs, valid)
 
     got = run(lambda q, ck, cv, m: ca.fused(q, keys, values, ck, cv, m, 0.5, interpret=True))
-    want = run(lambda q, ck, cv, m: ca.xla(q[:, 0], keys + [q[:, 1]], values + [q[:, 2]], ck, cv, m, 0.5))
+    want = run(lambda q, ck, cv, m: _xla(q, keys, values, ck, cv, m, 0.5))
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 

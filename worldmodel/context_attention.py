@@ -25,19 +25,20 @@ TILE = 64
 INTERPRET = False
 
 
-def xla(q, keys, values, ck, cv, valid, scale: float):
-    """q (N, H, D) the candidates' queries; keys, values: their imagined steps' so far, this one last, each
-    (N, H, D); ck, cv (T, H, D) the shared context, valid (T,) which of its steps are visible. Returns (N, H, D)
-    in q's dtype."""
+def xla(q, kn, vn, ok, ck, cv, valid, scale: float):
+    """Attention of q (N, H, D) over a context and the candidates' imagined keys kn, values vn (N, n, H, D), of
+    which ok (n,) are visible. The context ck, cv is shared (T, H, D) with valid (T,), or per candidate
+    (N, T, H, D) with valid (N, T). Returns (N, H, D) in vn's dtype."""
     ein = functools.partial(jnp.einsum, preferred_element_type=jnp.float32)
-    s_ctx = jnp.where(valid[None, None], ein("nhd,thd->nht", q, ck), -1e30)
-    s_own = jnp.stack([ein("nhd,nhd->nh", q, k) for k in keys], -1)
-    probs = jax.nn.softmax(jnp.concatenate([s_ctx, s_own], -1) * scale, -1).astype(q.dtype)
-    p_ctx, p_own = probs[..., : ck.shape[0]], probs[..., ck.shape[0]:]
-    out = ein("nht,thd->nhd", p_ctx, cv)
-    for i, v in enumerate(values):
-        out = out + p_own[..., i:i + 1] * v.astype(jnp.float32)
-    return out.astype(q.dtype)
+    shared = ck.ndim == 3
+    s_ctx = ein("nhd,thd->nht" if shared else "nhd,nthd->nht", q, ck)
+    m_ctx = valid[None, None, :] if shared else valid[:, None, :]
+    s_new = ein("nhd,nthd->nht", q, kn)
+    scores = jnp.concatenate([jnp.where(m_ctx, s_ctx, -1e30), jnp.where(ok[None, None], s_new, -1e30)], -1) * scale
+    probs = jax.nn.softmax(scores, -1).astype(vn.dtype)
+    p_ctx, p_new = probs[..., : ck.shape[-3]], probs[..., ck.shape[-3]:]
+    attn = ein("nht,thd->nhd" if shared else "nht,nthd->nhd", p_ctx, cv)
+    return (attn + ein("nht,nthd->nhd", p_new, vn)).astype(vn.dtype)
 
 
 def _kernel(*refs, n_earlier: int, n: int, t: int, scale: float):
@@ -70,8 +71,9 @@ def _kernel(*refs, n_earlier: int, n: int, t: int, scale: float):
 
 
 def fused(qkv, keys, values, ck, cv, valid, scale: float, interpret: bool = False):
-    """:func:`xla` as one Pallas kernel (Triton on a CUDA GPU; ``interpret`` runs it anywhere, for tests), with
-    this step's queries, keys and values as one (N, 3, H, D) array and ``keys``, ``values`` the earlier steps'.
+    """:func:`xla` with a shared context and every imagined step visible, as one Pallas kernel (Triton on a CUDA
+    GPU; ``interpret`` runs it anywhere, for tests), with this step's queries, keys and values as one
+    (N, 3, H, D) array and ``keys``, ``values`` the earlier steps' (N, H, D) each.
     One array, not three: separate operands would each be a copy of XLA's slice of the projection's output."""
     N, _, H, D = qkv.shape
     T = ck.shape[0]
@@ -102,7 +104,8 @@ def attention(project, project_stacked, x, keys, values, ck, cv, valid, scale: f
 
     def plain(x, keys, values, ck, cv, valid):
         q, k, v = project(x)
-        return xla(q, list(keys) + [k], list(values) + [v], ck, cv, valid, scale), k, v
+        kn, vn = jnp.stack(list(keys) + [k], 1), jnp.stack(list(values) + [v], 1)
+        return xla(q, kn, vn, jnp.ones(kn.shape[1], bool), ck, cv, valid, scale), k, v
 
     def kernel(x, keys, values, ck, cv, valid):
         qkv = project_stacked(x)

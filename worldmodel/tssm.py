@@ -196,25 +196,12 @@ class TSSM(WorldModel):
         pos0 = jnp.broadcast_to(context["pos"], (B,))
         z0 = context["stoch"]  # batch 1 when shared: its share of the first token is computed once
         scale = 1.0 / math.sqrt(t.head_dim)
-        m_ctx = valid[0][None, None, :] if shared else valid[:, None, :]
 
         def attend(li, q, kn, vn, ok):
             """Attention of q (B, H, Dh) over the context and the imagined keys kn (B, n, H, Dh) where ok (n,)."""
-            ein = functools.partial(jnp.einsum, preferred_element_type=jnp.float32)
             if shared:
-                s_ctx = ein("bhd,thd->bht", q, ck[0, li])
-            else:
-                s_ctx = ein("bhd,bthd->bht", q, ck[:, li])
-            s_new = ein("bhd,bthd->bht", q, kn)
-            scores = jnp.concatenate([jnp.where(m_ctx, s_ctx, -1e30),
-                                      jnp.where(ok[None, None], s_new, -1e30)], -1) * scale
-            probs = jax.nn.softmax(scores, -1).astype(vn.dtype)
-            p_ctx, p_new = probs[..., : ck.shape[2]], probs[..., ck.shape[2]:]
-            if shared:
-                attn = ein("bht,thd->bhd", p_ctx, cv[0, li])
-            else:
-                attn = ein("bht,bthd->bhd", p_ctx, cv[:, li])
-            return (attn + ein("bht,bthd->bhd", p_new, vn)).astype(vn.dtype)
+                return context_attention.xla(q, kn, vn, ok, ck[0, li], cv[0, li], valid[0], scale)
+            return context_attention.xla(q, kn, vn, ok, ck[:, li], cv[:, li], valid, scale)
 
         def step(z, a, eps, i, attend_step):
             """One imagined step; ``attend_step(li, x)`` adds the step's key/value at layer li to its cache and
