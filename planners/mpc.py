@@ -70,17 +70,20 @@ class WorldModelPlanner:
         self.window = window
         graphdef, params = nnx.split(model)
         # The candidates' roll-outs run inside CEM's loop through a copy whose weights are already in the compute
-        # dtype: cast inside the jitted plan, XLA moves the casts into the loop and repeats them every iteration.
+        # dtype and assembled (fuse_weights): done inside the jitted plan, XLA moves that work into the loop and
+        # repeats it every iteration.
         rollout = nnx.clone(model)
         cast_to_compute_dtype(rollout)
-        self._params = (params, nnx.state(rollout))
-        self._plan = jax.jit(self._build(graphdef))
+        rollout.fuse_weights()
+        rollout_def, rollout_params = nnx.split(rollout)
+        self._params = (params, rollout_params)
+        self._plan = jax.jit(self._build(graphdef, rollout_def))
 
-    def _build(self, graphdef):
+    def _build(self, graphdef, rollout_def):
         cfg = self.cem_cfg
 
         def plan(params, images, actions, is_first, masks, keys, means):
-            model, rollout = nnx.merge(graphdef, params[0]), nnx.merge(graphdef, params[1])
+            model, rollout = nnx.merge(graphdef, params[0]), nnx.merge(rollout_def, params[1])
 
             def one(img, act, first, mask, key, mean):
                 _, ctx = model.observe(img[None], act[None], first[None])

@@ -8,7 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
+from worldmodel import add_norm
 from worldmodel import context_attention as ca
 from worldmodel.config import load_config
 from worldmodel.models import build_model
@@ -59,17 +61,20 @@ def test_kernel_under_vmap_equals_xla():
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
-def test_tssm_candidates_through_the_kernel_match_one_by_one(monkeypatch):
-    """The TSSM's planning path with the kernel (forced here, as on a GPU) equals imagining each candidate alone
-    (no shared context: the XLA attention over the broadcast history)."""
-    monkeypatch.setattr(ca, "INTERPRET", True)
+def test_tssm_candidates_through_the_kernels_match_one_by_one(monkeypatch):
+    """The TSSM's planning path with the kernels (forced here, as on a GPU) and fused weights (the planner's copy)
+    equals imagining each candidate alone in XLA (no shared context: attention over the broadcast history)."""
     model = build_model(load_config(CONFIGS / "tssm-tiny.yaml").model, seed=1)
     k1, k2 = jax.random.split(jax.random.key(0))
     images = jax.random.uniform(k1, (1, 6, 64, 64, 3)) - 0.5
     actions = jax.random.uniform(k2, (1, 6, 4), minval=-1, maxval=1)
     _, ctx = model.observe(images, actions, jnp.zeros((1, 6), bool).at[:, 2].set(True))
     cands = jax.random.uniform(jax.random.key(3), (5, 2, 4), minval=-1, maxval=1)
-    many = model.imagine(ctx, cands)
-    for j in range(5):
-        one = model.imagine(ctx, cands[j:j + 1])
+    alone = [model.imagine(ctx, cands[j:j + 1]) for j in range(5)]
+    monkeypatch.setattr(ca, "INTERPRET", True)
+    monkeypatch.setattr(add_norm, "INTERPRET", True)
+    fused = nnx.clone(model)
+    fused.fuse_weights()
+    many = fused.imagine(ctx, cands)
+    for j, one in enumerate(alone):
         jax.tree.map(lambda x, y: np.testing.assert_allclose(x[j:j + 1], y, atol=1e-5), many, one)

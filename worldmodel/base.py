@@ -40,6 +40,10 @@ class WorldModel(nnx.Module):
         post, _, context = self.infer(images, actions, is_first, key)
         return post, context
 
+    def fuse_weights(self) -> None:
+        """Precompute, in place, weights that imagination would otherwise assemble on every call (XLA does not
+        hoist them out of the planner's loop). For inference copies only: training updates the originals."""
+
     def imagine(self, context, actions, key=None):
         """Prior states (B, K) for future actions (B, K, 4), starting after the last observed step."""
         raise NotImplementedError

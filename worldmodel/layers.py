@@ -95,7 +95,7 @@ def linear(in_dim: int, out_dim: int, *, dtype=jnp.float32, out_dtype=jnp.float3
     return nnx.Linear(in_dim, out_dim, dtype=dtype, preferred_element_type=out_dtype, rngs=rngs, **kw)
 
 
-def _dense(layer: nnx.Linear, x, kernel, bias):
+def dense(layer: nnx.Linear, x, kernel, bias):
     """``x @ kernel + bias`` computed exactly as ``layer`` computes its own (dtypes, precision, accumulation)."""
     x, kernel, bias = layer.promote_dtype((x, kernel, bias), dtype=layer.dtype)
     y = layer.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())), precision=layer.precision,
@@ -108,7 +108,7 @@ def linear_blocks(layer: nnx.Linear, x, blocks: int) -> list:
     nothing reads, but not half of one (planning reads a Gaussian's mean, never its std)."""
     kernel, bias = layer.kernel[...], layer.bias[...]
     n = kernel.shape[1] // blocks
-    return [_dense(layer, x, kernel[:, i * n:(i + 1) * n], bias[i * n:(i + 1) * n]) for i in range(blocks)]
+    return [dense(layer, x, kernel[:, i * n:(i + 1) * n], bias[i * n:(i + 1) * n]) for i in range(blocks)]
 
 
 def linear_concat(layers, x):
@@ -116,7 +116,7 @@ def linear_concat(layers, x):
     kernel = jnp.concatenate([layer.kernel[...] for layer in layers], 1)
     biases = [layer.bias for layer in layers]
     bias = None if biases[0] is None else jnp.concatenate([b[...] for b in biases])
-    return _dense(layers[0], x, kernel, bias)
+    return dense(layers[0], x, kernel, bias)
 
 
 def linear_on_parts(layer: nnx.Linear, parts):
@@ -124,7 +124,7 @@ def linear_on_parts(layer: nnx.Linear, parts):
     copy of every candidate's features in each CEM iteration)."""
     kernel, bias = layer.kernel[...], layer.bias[...]
     rows = np.cumsum([0] + [x.shape[-1] for x in parts])
-    terms = [_dense(layer, x, kernel[a:b], bias if a == 0 else None) for x, a, b in zip(parts, rows, rows[1:])]
+    terms = [dense(layer, x, kernel[a:b], bias if a == 0 else None) for x, a, b in zip(parts, rows, rows[1:])]
     return sum(terms[1:], terms[0])
 
 

@@ -22,9 +22,11 @@ import jax.numpy as jnp
 from flax import nnx
 
 from worldmodel import context_attention, dists
+from worldmodel.add_norm import add_norm
 from worldmodel.base import WorldModel, broadcast_context, segment_starts
 from worldmodel.config import ACTION_DIM, ModelConfig, TSSMConfig
-from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dropout, elu, linear, linear_concat, linear_on_parts
+from worldmodel.layers import (MLP, ConvDecoder, ConvEncoder, dense, dropout, elu, linear, linear_concat,
+                               linear_on_parts)
 
 
 # Imagination horizons up to this run as an unrolled loop without preallocated caches (see TSSM.imagine).
@@ -58,22 +60,32 @@ class Block(nnx.Module):
         self.ffn_in = lin(d, cfg.ffn)
         self.ffn_out = lin(cfg.ffn, d)
 
-    def qkv(self, x):
-        xn = self.ln_attn(x)
-        shape = x.shape[:-1] + (self.cfg.heads, self.cfg.head_dim)
+
+    def project(self, xn):
+        """q, k, v (..., heads, head_dim) of the normalised input xn."""
+        shape = xn.shape[:-1] + (self.cfg.heads, self.cfg.head_dim)
         return tuple(lin(xn).reshape(shape) for lin in (self.q, self.k, self.v))
 
-    def qkv_stacked(self, x):
+    def project_stacked(self, xn):
         """q, k and v as one (..., 3, heads, head_dim) array from one matmul."""
-        shape = x.shape[:-1] + (3, self.cfg.heads, self.cfg.head_dim)
-        return linear_concat((self.q, self.k, self.v), self.ln_attn(x)).reshape(shape)
+        shape = xn.shape[:-1] + (3, self.cfg.heads, self.cfg.head_dim)
+        fused = getattr(self, "qkv_kernel", None)  # set by TSSM.fuse_weights in inference copies
+        if fused is None:
+            return linear_concat((self.q, self.k, self.v), xn).reshape(shape)
+        return dense(self.q, xn, fused[...], None).reshape(shape)
+
+    def attended(self, attn):
+        """The attention sub-layer's output for values ``attn`` (..., heads, head_dim)."""
+        return self.out(attn.reshape(attn.shape[:-2] + (-1,)))
+
+    def ffn(self, xn):
+        return self.ffn_out(jax.nn.relu(self.ffn_in(xn)))
 
     def finish(self, x, attn, keys):
         """Residual updates after attention values ``attn`` (..., heads, head_dim) were computed."""
         k1, k2 = (None, None) if keys is None else keys
-        x = x + dropout(self.out(attn.reshape(attn.shape[:-2] + (-1,))), self.cfg.dropout, k1)
-        y = self.ffn_out(jax.nn.relu(self.ffn_in(self.ln_ffn(x))))
-        return x + dropout(y, self.cfg.dropout, k2)
+        x = x + dropout(self.attended(attn), self.cfg.dropout, k1)
+        return x + dropout(self.ffn(self.ln_ffn(x)), self.cfg.dropout, k2)
 
 
 class TSSM(WorldModel):
@@ -102,6 +114,10 @@ class TSSM(WorldModel):
         groups["decoder"] = [self.decoder]
         groups["reward"] = [self.reward_head]
         return groups
+
+    def fuse_weights(self):
+        for blk in self.blocks:
+            blk.qkv_kernel = nnx.Variable(jnp.concatenate([blk.q.kernel[...], blk.k.kernel[...], blk.v.kernel[...]], 1))
 
     # -- pieces ---------------------------------------------------------------------------------------------
     def _stats(self, raw):
@@ -138,7 +154,7 @@ class TSSM(WorldModel):
         scale = 1.0 / math.sqrt(t.head_dim)
         ks, vs = [], []
         for blk, lk in zip(self.blocks, layer_keys):
-            q, k, v = blk.qkv(x)
+            q, k, v = blk.project(blk.ln_attn(x))
             scores = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) * scale
             scores = jnp.where(mask[:, None], scores, -1e30)
             probs = dropout(jax.nn.softmax(scores, -1), t.attn_dropout, None if lk is None else lk[2])
@@ -204,11 +220,15 @@ class TSSM(WorldModel):
             return context_attention.xla(q, kn, vn, ok, ck[:, li], cv[:, li], valid, scale)
 
         def step(z, a, eps, i, attend_step):
-            """One imagined step; ``attend_step(li, x)`` adds the step's key/value at layer li to its cache and
-            returns the attention output of the step's queries."""
-            x = self._token(z, a, pos0 + i)
+            """One imagined step; ``attend_step(li, xn)`` adds the step's key/value at layer li (from the
+            normalised layer input xn) to its cache and returns the attention output of the step's queries.
+            Each residual add is fused with the LayerNorm after it (:mod:`worldmodel.add_norm`)."""
+            x, y = self._token(z, a, pos0 + i), None
             for li, blk in enumerate(self.blocks):
-                x = blk.finish(x, attend_step(li, x), None)
+                x, xn = add_norm(blk.ln_attn, x, y)
+                x, xn = add_norm(blk.ln_ffn, x, blk.attended(attend_step(li, xn)))
+                y = blk.ffn(xn)
+            x = x + y
             prior = self._stats(self.prior_net(x))
             z = dists.sample_with(prior, eps)
             return z, {"deter": x, "stoch": z, **prior}
@@ -217,13 +237,13 @@ class TSSM(WorldModel):
         if K <= UNROLL:
             keys, values = [[] for _ in self.blocks], [[] for _ in self.blocks]
 
-            def grow(li, x):
+            def grow(li, xn):
                 blk = self.blocks[li]
                 if shared:  # the planner's case: one fused kernel on a CUDA GPU
-                    out, k, v = context_attention.attention(blk.qkv, blk.qkv_stacked, x, keys[li], values[li],
-                                                            ck[0, li], cv[0, li], valid[0], scale)
+                    out, k, v = context_attention.attention(blk.project, blk.project_stacked, xn, keys[li],
+                                                            values[li], ck[0, li], cv[0, li], valid[0], scale)
                 else:
-                    q, k, v = blk.qkv(x)  # (B, H, Dh)
+                    q, k, v = blk.project(xn)  # (B, H, Dh)
                     out = attend(li, q, jnp.stack(keys[li] + [k], 1), jnp.stack(values[li] + [v], 1),
                                  jnp.ones(len(keys[li]) + 1, bool))
                 keys[li].append(k)
@@ -243,8 +263,8 @@ class TSSM(WorldModel):
             a, e, i = xs
             nk, nv = list(nk), list(nv)
 
-            def write(li, x):
-                q, k, v = self.blocks[li].qkv(x)
+            def write(li, xn):
+                q, k, v = self.blocks[li].project(xn)
                 nk[li], nv[li] = nk[li].at[:, i].set(k), nv[li].at[:, i].set(v)
                 return attend(li, q, nk[li], nv[li], slots <= i)
 
