@@ -60,7 +60,6 @@ class Block(nnx.Module):
         self.ffn_in = lin(d, cfg.ffn)
         self.ffn_out = lin(cfg.ffn, d)
 
-
     def project(self, xn):
         """q, k, v (..., heads, head_dim) of the normalised input xn."""
         shape = xn.shape[:-1] + (self.cfg.heads, self.cfg.head_dim)
@@ -117,7 +116,7 @@ class TSSM(WorldModel):
 
     def fuse_weights(self):
         for blk in self.blocks:
-            blk.qkv_kernel = nnx.Variable(jnp.concatenate([blk.q.kernel[...], blk.k.kernel[...], blk.v.kernel[...]], 1))
+            blk.qkv_kernel = nnx.Variable(jnp.concatenate([lin.kernel[...] for lin in (blk.q, blk.k, blk.v)], 1))
 
     # -- pieces ---------------------------------------------------------------------------------------------
     def _stats(self, raw):
