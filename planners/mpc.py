@@ -52,12 +52,12 @@ def load_planner_model(path, image_size: int, precision: dict | None = None):
     return model, cfg, step
 
 
-def to_display(images, outputs) -> np.ndarray:
+def to_display(images, outputs):
     """Model output images (..., H, W, C) in [-0.5, 0.5] -> uint8 RGB (rgb channels, else the first as grey)."""
-    x = np.clip((np.asarray(images) + 0.5) * 255.0, 0, 255).astype(np.uint8)
+    x = jnp.clip((images + 0.5) * 255.0, 0, 255).astype(jnp.uint8)
     if outputs[0] == "rgb":
         return x[..., :3]
-    return np.repeat(x[..., :1], 3, axis=-1)
+    return jnp.repeat(x[..., :1], 3, axis=-1)
 
 
 class WorldModelPlanner:
@@ -76,14 +76,19 @@ class WorldModelPlanner:
         cast_to_compute_dtype(rollout)
         rollout.fuse_weights()
         rollout_def, rollout_params = nnx.split(rollout)
-        self._params = (params, rollout_params)
-        self._plan = jax.jit(self._build(graphdef, rollout_def))
+        # Passed to the jitted plan as a flat list: flattening the two nnx states cost 0.12 ms of host time per
+        # call, more than the rest of the call's dispatch (0.1 ms; a Zen 5 CPU).
+        self._params, tree = jax.tree.flatten((params, rollout_params))
+        self._plan = jax.jit(self._build(graphdef, rollout_def, tree))
 
-    def _build(self, graphdef, rollout_def):
+    def _build(self, graphdef, rollout_def, tree):
         cfg = self.cem_cfg
 
-        def plan(params, images, actions, is_first, masks, keys, means):
+        def plan(leaves, images, actions, is_first, masks, keys, means):
+            params = jax.tree.unflatten(tree, leaves)
             model, rollout = nnx.merge(graphdef, params[0]), nnx.merge(rollout_def, params[1])
+            if means is None:
+                means = jnp.zeros((images.shape[0], cfg.horizon, 4))
 
             def one(img, act, first, mask, key, mean):
                 _, ctx = model.observe(img[None], act[None], first[None])
@@ -97,7 +102,8 @@ class WorldModelPlanner:
                 return best, model.decode(jax.tree.map(lambda x: x[:, :1], nxt))[0, 0], info["valid"], \
                     model.reward(nxt)[0, 0]
 
-            return jax.vmap(one)(images, actions, is_first, masks, keys, means)
+            best, imagined, valid, rew = jax.vmap(one)(images, actions, is_first, masks, keys, means)
+            return best, to_display(imagined, self.image.outputs), valid, rew
 
         return plan
 
@@ -107,14 +113,10 @@ class WorldModelPlanner:
 
     def plan(self, images, actions, is_first, masks, key, means=None) -> Plan:
         """images (E, window, H, W, C) float, actions (E, window, 4), is_first (E, window), masks (E, H, W)."""
-        e = images.shape[0]
-        keys = jax.random.split(key, e)
-        if means is None:
-            means = jnp.zeros((e, self.cem_cfg.horizon, 4))
-        best, imagined, valid, rew = self._plan(self._params, images, actions, is_first, masks, keys, means)
-        best = np.asarray(best)
-        return Plan(actions=best[:, 0], plans=best, imagined=to_display(imagined, self.image.outputs),
-                    valid=np.asarray(valid), predicted_reward=np.asarray(rew))
+        keys = jax.random.split(key, images.shape[0])
+        best, imagined, valid, rew = jax.device_get(self._plan(self._params, images, actions, is_first, masks,
+                                                               keys, means))  # one transfer
+        return Plan(actions=best[:, 0], plans=best, imagined=imagined, valid=valid, predicted_reward=rew)
 
 
 class History:
