@@ -26,14 +26,20 @@ def test_kernel_equals_xla(dtype, with_y):
     x = (3.0 + 2.0 * jax.random.normal(k1, (37, d))).astype(dtype)
     y = jax.random.normal(k2, (37, d)).astype(dtype) if with_y else None
     ln = _ln(d, dtype)
-    s, out = an.fused(x, y, ln.scale[...], ln.bias[...], ln.epsilon, dtype, interpret=True)
+    got = an.fused(x, y, ln.scale[...], ln.bias[...], ln.epsilon, dtype, interpret=True)
     want_s = x + y if with_y else x
-    assert s.dtype == out.dtype == dtype
-    np.testing.assert_array_equal(np.asarray(s, np.float32), np.asarray(want_s, np.float32))
+    if with_y:
+        s, out = got
+        assert s.dtype == dtype
+        np.testing.assert_array_equal(np.asarray(s, np.float32), np.asarray(want_s, np.float32))
+    else:
+        out = got
+    assert out.dtype == dtype
     tol = 1e-5 if dtype == jnp.float32 else 2e-2
     np.testing.assert_allclose(np.asarray(out, np.float32), np.asarray(ln(want_s), np.float32), atol=tol, rtol=tol)
     # and it normalises: with unit scale and no bias each row has mean 0 and variance 1
-    _, unit = an.fused(x, y, jnp.ones(d), jnp.zeros(d), ln.epsilon, jnp.float32, interpret=True)
+    unit = an.fused(x + y if with_y else x, None, jnp.ones(d), jnp.zeros(d), ln.epsilon, jnp.float32,
+                    interpret=True)
     np.testing.assert_allclose(unit.mean(1), 0.0, atol=1e-5)
     np.testing.assert_allclose(unit.var(1), 1.0, atol=1e-3)
 

@@ -26,15 +26,17 @@ INTERPRET = False
 
 
 def _kernel(*refs, has_y: bool, n: int, d: int, eps: float):
-    x_ref, y_ref = refs[0], refs[1] if has_y else None
-    g_ref, b_ref, s_ref, o_ref = refs[-4:]
+    if has_y:
+        x_ref, y_ref, g_ref, b_ref, s_ref, o_ref = refs
+    else:
+        x_ref, g_ref, b_ref, o_ref = refs
     cols = jnp.arange(x_ref.shape[1]) < d  # the block runs past the d features
     mask = (pl.program_id(0) * ROWS + jnp.arange(ROWS) < n)[:, None] & cols[None, :]
     load = functools.partial(pltriton.load, mask=mask, other=0)
     s = load(x_ref)
     if has_y:  # rounded to the stream's dtype before the statistics, as XLA's add then LayerNorm
         s = (s.astype(jnp.float32) + load(y_ref).astype(jnp.float32)).astype(s_ref.dtype)
-    pltriton.store(s_ref, s, mask=mask)
+        pltriton.store(s_ref, s, mask=mask)
     s = s.astype(jnp.float32)
     mean = jnp.sum(s, axis=1) / d
     var = jnp.maximum(jnp.sum(s * s, axis=1) / d - mean * mean, 0.0)
@@ -45,19 +47,20 @@ def _kernel(*refs, has_y: bool, n: int, d: int, eps: float):
 
 
 def fused(x, y, scale, bias, eps: float, out_dtype, interpret: bool = False):
-    """(x + y, LayerNorm(x + y)) for x, y (N, d) (y may be None: x and LayerNorm(x)) as one Pallas kernel (Triton
-    on a CUDA GPU; ``interpret`` runs it anywhere, for tests)."""
+    """(x + y, LayerNorm(x + y)) for x, y (N, d), or LayerNorm(x) when y is None, as one Pallas kernel (Triton on
+    a CUDA GPU; ``interpret`` runs it anywhere, for tests)."""
     N, d = x.shape
     width = 1 << (d - 1).bit_length()
     rows = pl.BlockSpec((ROWS, width), lambda i: (i, 0))
     vec = pl.BlockSpec((width,), lambda i: (0,))
     operands = (x,) if y is None else (x, y)
+    out = jax.ShapeDtypeStruct((N, d), out_dtype)
     return pl.pallas_call(
         functools.partial(_kernel, has_y=y is not None, n=N, d=d, eps=eps),
-        out_shape=(jax.ShapeDtypeStruct((N, d), x.dtype), jax.ShapeDtypeStruct((N, d), out_dtype)),
+        out_shape=out if y is None else (jax.ShapeDtypeStruct((N, d), x.dtype), out),
         grid=(pl.cdiv(N, ROWS),),
         in_specs=[rows] * len(operands) + [vec, vec],
-        out_specs=(rows, rows),
+        out_specs=rows if y is None else (rows, rows),
         compiler_params=pltriton.CompilerParams(num_warps=4, num_stages=1),
         interpret=interpret,
         name="add_norm",
@@ -75,8 +78,9 @@ def add_norm(ln: nnx.LayerNorm, x, y=None):
         return s, ln(s)
 
     def kernel(x, *y):
-        s, out = fused(x.reshape(-1, d), y[0].reshape(-1, d) if y else None, ln.scale[...], ln.bias[...],
-                       ln.epsilon, out_dtype, interpret=INTERPRET)
+        out = fused(x.reshape(-1, d), y[0].reshape(-1, d) if y else None, ln.scale[...], ln.bias[...], ln.epsilon,
+                    out_dtype, interpret=INTERPRET)
+        s, out = out if y else (x, out)
         return s.reshape(lead + (d,)), out.reshape(lead + (d,))
 
     args = (x,) if y is None else (x, y)

@@ -3,9 +3,10 @@
 # bfloat16 compute) with float32 and with bfloat16 activations (model.activation_dtype), at ENVS envs (default
 # "1 40"), in one call so the two compare. JSON lines go to $OUT/planners.jsonl; PROFILE=1 also traces each
 # (tools/trace_summary.py reads the traces). For what the precision does to the plans: tools/plan_precision.py.
-# BASE=REV (or a directory holding a tree) also runs revision REV's tree (git archive), alternating with this one
-# for ROUNDS rounds (default 1); its rows go to $OUT/planners_base.jsonl; both trees are timed by this tree's
-# benchmarks/planners.py. A carried tree: `git archive REV | tar x -C .gpu/base` here, carry ".gpu/base" too.
+# BASE="REV_OR_DIR ..." also runs those trees (a revision through git archive, or a directory holding a tree),
+# alternating with this one for ROUNDS rounds (default 1); the rows of each go to $OUT/planners_NAME.jsonl (NAME:
+# the basename); all trees are timed by this tree's benchmarks/planners.py. A carried tree: `git archive REV |
+# tar x -C .gpu/base` here, carry ".gpu/base" too.
 # XLA_FLAGS is passed on and recorded in each row, e.g. (Triton GEMMs, which may fuse the LayerNorms into them):
 #   XLA_FLAGS=--xla_gpu_triton_gemm_any=true ACTIVATIONS=bfloat16 ENVS=1 bash tools/gpu/planprec.sh
 set -uo pipefail
@@ -13,12 +14,11 @@ export PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 OUT=${OUT:-/tmp/planprec}; mkdir -p "$OUT"
 prof=(); [ "${PROFILE:-0}" = 1 ] && prof=(--profile /tmp/prof)
 trees=("$PWD:planners")
-if [ -d "${BASE:-}" ]; then  # a tree carried along (the machine's copy of .git may lack this session's commits)
-  cp -r "$BASE" /tmp/base_tree && trees+=("/tmp/base_tree:planners_base")
-elif [ -n "${BASE:-}" ]; then
-  rm -rf /tmp/base_tree && mkdir -p /tmp/base_tree && git archive "$BASE" | tar x -C /tmp/base_tree && trees+=("/tmp/base_tree:planners_base")
-fi
-[ -n "${BASE:-}" ] && cp benchmarks/planners.py /tmp/base_tree/benchmarks/
+for b in ${BASE:-}; do  # each a revision or a carried tree (the machine's .git may lack this session's commits)
+  name=$(basename "$b"); rm -rf "/tmp/tree_$name" && mkdir -p "/tmp/tree_$name"
+  if [ -d "$b" ]; then cp -r "$b"/. "/tmp/tree_$name"; else git archive "$b" | tar x -C "/tmp/tree_$name"; fi
+  cp benchmarks/planners.py "/tmp/tree_$name/benchmarks/" && trees+=("/tmp/tree_$name:planners_$name")
+done
 for _ in $(seq "${ROUNDS:-1}"); do
   for tree in "${trees[@]}"; do
     for act in ${ACTIVATIONS:-float32 bfloat16}; do
