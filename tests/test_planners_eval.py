@@ -50,6 +50,19 @@ def _history_inputs(planner, n_envs=2, steps=3, window=5, seed=0):
     return (*hist.arrays(), jnp.asarray(eps["mask"][:, -1]))
 
 
+def test_tssm_planner_takes_the_kernels_on_a_cuda_gpu_only():
+    """The plan lowered for CUDA (possible without a GPU) runs the candidates through the fused Pallas kernels;
+    lowered for this CPU it does not (their equality with XLA: test_worldmodel_context_attention, _add_norm)."""
+    cfg = load_config(ROOT / "configs" / "worldmodel" / "tssm-tiny.yaml")
+    planner = WorldModelPlanner(build_model(cfg.model), cfg, SMALL_CEM, window=5)
+    traced = planner._plan.trace(planner._params, *_history_inputs(planner), jax.random.split(jax.random.key(0), 2),
+                                 None)
+    cuda = traced.lower(lowering_platforms=("cuda",)).as_text()
+    for kernel in ("add_norm", "context_attention"):
+        assert f'name = "{kernel}"' in cuda
+    assert "triton" not in traced.lower().as_text()
+
+
 @pytest.mark.parametrize("kind", ["rssm", "tssm"])
 def test_planner_batched_equals_one_by_one_and_is_keyed(kind):
     cfg = load_config(ROOT / "configs" / "worldmodel" / f"{kind}-tiny.yaml")
