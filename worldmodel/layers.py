@@ -111,14 +111,6 @@ def linear_blocks(layer: nnx.Linear, x, blocks: int) -> list:
     return [dense(layer, x, kernel[:, i * n:(i + 1) * n], bias[i * n:(i + 1) * n]) for i in range(blocks)]
 
 
-def linear_concat(layers, x):
-    """``concatenate([layer(x) for layer in layers], -1)`` as one matmul (the layers' dtypes are the first's)."""
-    kernel = jnp.concatenate([layer.kernel[...] for layer in layers], 1)
-    biases = [layer.bias for layer in layers]
-    bias = None if biases[0] is None else jnp.concatenate([b[...] for b in biases])
-    return dense(layers[0], x, kernel, bias)
-
-
 def linear_on_parts(layer: nnx.Linear, parts):
     """``layer(concatenate(parts, -1))`` as a sum of one matmul per part, without building the concatenation (a
     copy of every candidate's features in each CEM iteration)."""

@@ -25,8 +25,7 @@ from worldmodel import context_attention, dists
 from worldmodel.add_norm import add_norm
 from worldmodel.base import WorldModel, broadcast_context, segment_starts
 from worldmodel.config import ACTION_DIM, ModelConfig, TSSMConfig
-from worldmodel.layers import (MLP, ConvDecoder, ConvEncoder, dense, dropout, elu, linear, linear_concat,
-                               linear_on_parts)
+from worldmodel.layers import MLP, ConvDecoder, ConvEncoder, dense, dropout, elu, linear, linear_on_parts
 
 
 # Imagination horizons up to this run as an unrolled loop without preallocated caches (see TSSM.imagine).
@@ -68,10 +67,13 @@ class Block(nnx.Module):
     def project_stacked(self, xn):
         """q, k and v as one (..., 3, heads, head_dim) array from one matmul."""
         shape = xn.shape[:-1] + (3, self.cfg.heads, self.cfg.head_dim)
-        fused = getattr(self, "qkv_kernel", None)  # set by TSSM.fuse_weights in inference copies
-        if fused is None:
-            return linear_concat((self.q, self.k, self.v), xn).reshape(shape)
-        return dense(self.q, xn, fused[...], None).reshape(shape)
+        stored = getattr(self, "qkv_kernel", None)  # set by TSSM.fuse_weights in inference copies
+        kernel = self.stacked_kernel() if stored is None else stored[...]
+        return dense(self.q, xn, kernel, None).reshape(shape)
+
+    def stacked_kernel(self):
+        """The q, k and v kernels side by side (the projections have no bias)."""
+        return jnp.concatenate([lin.kernel[...] for lin in (self.q, self.k, self.v)], 1)
 
     def attended(self, attn):
         """The attention sub-layer's output for values ``attn`` (..., heads, head_dim)."""
@@ -116,7 +118,7 @@ class TSSM(WorldModel):
 
     def fuse_weights(self):
         for blk in self.blocks:
-            blk.qkv_kernel = nnx.Variable(jnp.concatenate([lin.kernel[...] for lin in (blk.q, blk.k, blk.v)], 1))
+            blk.qkv_kernel = nnx.Variable(blk.stacked_kernel())
 
     # -- pieces ---------------------------------------------------------------------------------------------
     def _stats(self, raw):
