@@ -398,14 +398,15 @@ def test_conv_forms_equal_the_library_layers(name):
     assert y.shape == (2, 64, 64, 3)
 
 
-@pytest.mark.parametrize("k, h, w", [(6, 5, 4), (5, 1, 1)])
-def test_transposed_conv_forms_have_the_library_gradients(k, h, w):
-    """The col2im form's hand-written gradient equals the library layer's (also on a 1x1 input)."""
+@pytest.mark.parametrize("k, h, w, c", [(6, 5, 4, 3), (6, 5, 4, 16), (5, 1, 1, 3)])
+def test_transposed_conv_forms_have_the_library_gradients(k, h, w, c):
+    """The col2im form's hand-written gradient equals the library layer's (also on a 1x1 input), with the taps
+    stacked (2 x 2 phases of 3 channels) and tap by tap (of 16: 64 per tap, layers.PER_TAP_CHANNELS)."""
     from worldmodel import layers
 
-    layer = nnx.ConvTranspose(8, 3, (k, k), strides=(2, 2), padding="VALID", rngs=nnx.Rngs(0))
+    layer = nnx.ConvTranspose(8, c, (k, k), strides=(2, 2), padding="VALID", rngs=nnx.Rngs(0))
     x = jax.random.normal(jax.random.key(0), (2, h, w, 8))
-    w = jax.random.normal(jax.random.key(1), (2, 2 * (h - 1) + k, 2 * (w - 1) + k, 3))
+    w = jax.random.normal(jax.random.key(1), (2, 2 * (h - 1) + k, 2 * (w - 1) + k, c))
 
     def grads(**kw):
         def f(params, x):

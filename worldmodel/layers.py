@@ -47,8 +47,9 @@ def dropout(x, rate: float, key):
 
 # Frames per piece when the CPU backend runs the decoder piece by piece, so each piece's col2im buffers stay small
 # (full TSSM update on the 2-core AMD CPU: 16.8 s and 8.3 GB peak memory in pieces of 50, 17.7-18.4 s and 17.7 GB
-# whole; docs/benchmarks.md). The encoder gains nothing from it.
-CPU_FRAMES_PER_PIECE = 50
+# whole); pieces of 10 keep them in cache (2-core Zen 5: RSSM update 3.19 -> 2.88 s, TSSM 6.52 -> 6.15 s against
+# 50; docs/benchmarks.md). The encoder gains nothing from it.
+CPU_FRAMES_PER_PIECE = 10
 
 
 def _flat_apply(fn, x, event_dims: int, pieces: bool = False):
@@ -253,13 +254,20 @@ def _col2im_fwd(x, w, J):
 def _col2im_bwd(J, res, g):
     x, w = res
     n, h, wd, cin = x.shape
-    w4 = w.reshape(cin, J, J, -1)
-    dx, dw = 0.0, []
-    for a in range(J):
-        for b in range(J):
-            tap = g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + wd].astype(x.dtype)  # as _shift_sum_bwd
-            dx = dx + jnp.einsum("nhwc,kc->nhwk", tap, w4[:, a, b], preferred_element_type=jnp.float32)
-            dw.append(jnp.einsum("nhwk,nhwc->kc", x, tap, preferred_element_type=jnp.float32))
+    taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + wd].astype(x.dtype)  # as _shift_sum_bwd
+            for a in range(J) for b in range(J)]
+    if g.shape[-1] < PER_TAP_CHANNELS:
+        # Few channels per tap (the last layer's 2 x 2 phases of 3): the taps stacked into one (pixels, J * J * C)
+        # matrix and each gradient one matmul. Tap by tap, such thin matmuls re-read x and the input gradient once
+        # per tap: the RSSM's 30 -> 64 layer's backward over 2,500 frames 0.61 -> 0.25 s (2-core Zen 5).
+        t = jnp.stack(taps, 3).reshape(-1, w.shape[1])
+        x2 = x.reshape(-1, cin)
+        dx = jnp.dot(t, w.T, preferred_element_type=jnp.float32).reshape(x.shape)
+        return dx.astype(x.dtype), jnp.dot(x2.T, t, preferred_element_type=jnp.float32).astype(w.dtype)
+    w4 = w.reshape(cin, J * J, -1)
+    dx = sum(jnp.einsum("nhwc,kc->nhwk", tap, w4[:, i], preferred_element_type=jnp.float32)
+             for i, tap in enumerate(taps))
+    dw = [jnp.einsum("nhwk,nhwc->kc", x, tap, preferred_element_type=jnp.float32) for tap in taps]
     return dx.astype(x.dtype), jnp.stack(dw, 1).reshape(w.shape).astype(w.dtype)
 
 
