@@ -400,8 +400,7 @@ def test_conv_forms_equal_the_library_layers(name):
 
 @pytest.mark.parametrize("k, h, w, c", [(6, 5, 4, 3), (6, 5, 4, 16), (5, 1, 1, 3)])
 def test_transposed_conv_forms_have_the_library_gradients(k, h, w, c):
-    """The col2im form's hand-written gradient equals the library layer's (also on a 1x1 input), with the taps
-    stacked (2 x 2 phases of 3 channels) and tap by tap (of 16: 64 per tap, layers.PER_TAP_CHANNELS)."""
+    """The col2im form's hand-written gradient equals the library layer's (also on a 1x1 input)."""
     from worldmodel import layers
 
     layer = nnx.ConvTranspose(8, c, (k, k), strides=(2, 2), padding="VALID", rngs=nnx.Rngs(0))

@@ -240,10 +240,12 @@ def _matmul_shift_sum(x, w, J: int):
     return _shift_sum((x @ w).reshape(n, h, wd, J, J, -1))
 
 
-# The same with a gradient of one matmul per tap. Why (CPU): through _shift_sum's gradient, the output gradient's
-# taps were copied out, stacked into one array and transposed for the kernel's gradient, three copies of a tensor
-# J * J times the layer's output (of the 13 -> 30 layer, ~1 s of a 7 s RSSM update on a 2-core CPU); per tap,
-# only the slices are copied.
+# The same with the gradient written as two 2-D matmuls over the stacked taps of the output gradient. Through
+# _shift_sum's gradient, XLA's CPU backend also transposed the stacked taps for the kernel's gradient (a third copy
+# of a tensor J * J times the layer's output). One matmul per tap (session 24) copied each tap twice, once per
+# gradient, in thin matmuls; stacked, in pieces of 10 frames: the RSSM decoder's forward + backward over 2,500
+# frames 1.62-1.97 s through _shift_sum's gradient, 1.34-1.40 s this way; whole updates against per tap RSSM
+# 2.96, 2.88 -> 2.84, 2.70 s, TSSM 6.48 -> 6.20 s (2-core Zen 5, docs/benchmarks.md).
 _col2im = jax.custom_vjp(_matmul_shift_sum, nondiff_argnums=(2,))
 
 
@@ -254,21 +256,11 @@ def _col2im_fwd(x, w, J):
 def _col2im_bwd(J, res, g):
     x, w = res
     n, h, wd, cin = x.shape
-    taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + wd].astype(x.dtype)  # as _shift_sum_bwd
-            for a in range(J) for b in range(J)]
-    if g.shape[-1] < PER_TAP_CHANNELS:
-        # Few channels per tap (the last layer's 2 x 2 phases of 3): the taps stacked into one (pixels, J * J * C)
-        # matrix and each gradient one matmul. Tap by tap, such thin matmuls re-read x and the input gradient once
-        # per tap: the RSSM's 30 -> 64 layer's backward over 2,500 frames 0.61 -> 0.25 s (2-core Zen 5).
-        t = jnp.stack(taps, 3).reshape(-1, w.shape[1])
-        x2 = x.reshape(-1, cin)
-        dx = jnp.dot(t, w.T, preferred_element_type=jnp.float32).reshape(x.shape)
-        return dx.astype(x.dtype), jnp.dot(x2.T, t, preferred_element_type=jnp.float32).astype(w.dtype)
-    w4 = w.reshape(cin, J * J, -1)
-    dx = sum(jnp.einsum("nhwc,kc->nhwk", tap, w4[:, i], preferred_element_type=jnp.float32)
-             for i, tap in enumerate(taps))
-    dw = [jnp.einsum("nhwk,nhwc->kc", x, tap, preferred_element_type=jnp.float32) for tap in taps]
-    return dx.astype(x.dtype), jnp.stack(dw, 1).reshape(w.shape).astype(w.dtype)
+    taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + wd] for a in range(J) for b in range(J)]
+    t = jnp.stack(taps, 3).reshape(-1, w.shape[1]).astype(x.dtype)  # (pixels, J * J * C), as _shift_sum_bwd
+    dx = jnp.dot(t, w.T, preferred_element_type=jnp.float32).reshape(x.shape)
+    dw = jnp.dot(x.reshape(-1, cin).T, t, preferred_element_type=jnp.float32)
+    return dx.astype(x.dtype), dw.astype(w.dtype)
 
 
 _col2im.defvjp(_col2im_fwd, _col2im_bwd)
