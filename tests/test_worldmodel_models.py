@@ -398,7 +398,7 @@ def test_conv_forms_equal_the_library_layers(name):
     assert y.shape == (2, 64, 64, 3)
 
 
-@pytest.mark.parametrize("k, h, w, c", [(6, 5, 4, 3), (6, 5, 4, 16), (5, 1, 1, 3)])
+@pytest.mark.parametrize("k, h, w, c", [(6, 5, 4, 3), (6, 5, 4, 16), (5, 3, 2, 4), (5, 1, 1, 3)])
 def test_transposed_conv_forms_have_the_library_gradients(k, h, w, c):
     """The col2im form's hand-written gradient equals the library layer's (also on a 1x1 input)."""
     from worldmodel import layers

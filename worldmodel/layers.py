@@ -234,30 +234,44 @@ def _shift_sum_bwd(res, g):
 _shift_sum.defvjp(_shift_sum_fwd, _shift_sum_bwd)
 
 
-def _matmul_shift_sum(x, w, J: int):
-    """``_shift_sum`` of ``x @ w``, whose columns are J x J taps of each output pixel's contributions."""
+def _matmul_shift_sum(x, w, s: int, k: int):
+    """``_shift_sum`` of ``x @ w``, the phases of a k x k, stride-s transposed convolution. w's columns are either
+    the J x J taps of every phase in the order summed (k a multiple of s), or only the k x k real taps, the
+    zero taps inserted after the matmul (which then covers 25 of 36 taps for k5, s2)."""
+    J, p = -(-k // s), -(-k // s) * s - k
     n, h, wd = x.shape[:3]
-    return _shift_sum((x @ w).reshape(n, h, wd, J, J, -1))
+    z = x @ w
+    if p:
+        z = jnp.pad(z.reshape(n, h, wd, k, k, -1), ((0, 0),) * 3 + ((0, p), (0, p), (0, 0)))
+        z = z.reshape(n, h, wd, J, s, J, s, -1)[:, :, :, ::-1, :, ::-1].transpose(0, 1, 2, 3, 5, 4, 6, 7)
+    return _shift_sum(z.reshape(n, h, wd, J, J, -1))
 
 
-# The same with the gradient written as two 2-D matmuls over the stacked taps of the output gradient. Through
-# _shift_sum's gradient, XLA's CPU backend also transposed the stacked taps for the kernel's gradient (a third copy
-# of a tensor J * J times the layer's output). One matmul per tap (session 24) copied each tap twice, once per
-# gradient, in thin matmuls; stacked, in pieces of 10 frames: the RSSM decoder's forward + backward over 2,500
-# frames 1.62-1.97 s through _shift_sum's gradient, 1.34-1.40 s this way; whole updates against per tap RSSM
-# 2.96, 2.88 -> 2.84, 2.70 s, TSSM 6.48 -> 6.20 s (2-core Zen 5, docs/benchmarks.md).
-_col2im = jax.custom_vjp(_matmul_shift_sum, nondiff_argnums=(2,))
+# The same with the gradient written as two 2-D matmuls over the taps of the output gradient that w's columns
+# hold, stacked. Through _shift_sum's gradient, XLA's CPU backend also transposed the stacked taps for the
+# kernel's gradient (a third copy of a tensor J * J times the layer's output) and, for k5, the zero taps out
+# again. One matmul per tap (session 24) copied each tap twice, once per gradient, in thin matmuls; stacked, in
+# pieces of 10 frames: the RSSM decoder's forward + backward over 2,500 frames 1.62-1.97 s through _shift_sum's
+# gradient, 1.34-1.40 s this way; whole updates against per tap RSSM 2.96, 2.88 -> 2.84, 2.70 s, TSSM 6.48 ->
+# 6.20 s (2-core Zen 5, docs/benchmarks.md).
+_col2im = jax.custom_vjp(_matmul_shift_sum, nondiff_argnums=(2, 3))
 
 
-def _col2im_fwd(x, w, J):
-    return _matmul_shift_sum(x, w, J), (x, w)
+def _col2im_fwd(x, w, s, k):
+    return _matmul_shift_sum(x, w, s, k), (x, w)
 
 
-def _col2im_bwd(J, res, g):
+def _col2im_bwd(s, k, res, g):
     x, w = res
     n, h, wd, cin = x.shape
-    taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + wd] for a in range(J) for b in range(J)]
-    t = jnp.stack(taps, 3).reshape(-1, w.shape[1]).astype(x.dtype)  # (pixels, J * J * C), as _shift_sum_bwd
+    J = -(-k // s)
+    if J * s > k:  # real tap (u, v) is phase (u % s, v % s) of tap (u // s, v // s) (see _matmul_shift_sum)
+        c = g.shape[-1] // (s * s)
+        taps = [g[:, u // s: u // s + h, v // s: v // s + wd, c * (u % s * s + v % s): c * (u % s * s + v % s + 1)]
+                for u in range(k) for v in range(k)]
+    else:  # as _shift_sum_bwd
+        taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + wd] for a in range(J) for b in range(J)]
+    t = jnp.stack(taps, 3).reshape(-1, w.shape[1]).astype(x.dtype)  # (pixels, w's columns)
     dx = jnp.dot(t, w.T, preferred_element_type=jnp.float32).reshape(x.shape)
     dw = jnp.dot(x.reshape(-1, cin).T, t, preferred_element_type=jnp.float32)
     return dx.astype(x.dtype), dw.astype(w.dtype)
@@ -290,18 +304,14 @@ def _subpixel(x, flip, stride: int):
     k, _, cin, cout = flip.shape
     n, h, w = x.shape[:3]
     s, J = stride, -(-k // stride)  # taps per phase and axis
-    p = J * s - k  # zero taps per axis when the phases are padded to J taps each (k5, s2: 11 of 36 in 2-D)
-    # out[s*q + r] = sum_j x[q - j] * flip(kernel)[r + s*j]; z holds x[q] * flip(kernel)[r + s*j] for every
-    # tap j (in reverse order, as _shift_sum sums them) and phase r
-    if p:  # the matmul over the real taps only, the zeros inserted after it (TSSM's k5 layer 4.1 -> 3.2 s)
-        z = (x @ flip.transpose(2, 0, 1, 3).reshape(cin, k * k * cout)).reshape(n, h, w, k, k, cout)
-        z = jnp.pad(z, ((0, 0),) * 3 + ((0, p), (0, p), (0, 0))).reshape(n, h, w, J, s, J, s, cout)
-        z = z[:, :, :, ::-1, :, ::-1].transpose(0, 1, 2, 3, 5, 4, 6, 7)
-        y = _shift_sum(z.reshape(n, h, w, J, J, s * s * cout))
-    else:  # the kernel rearranged instead, so that the matmul writes z in the layout summed (no copy of z)
-        sub = flip.reshape(J, s, J, s, cin, cout)[::-1, :, ::-1].transpose(4, 0, 2, 1, 3, 5)
-        sub = sub.reshape(cin, J * J * s * s * cout)
-        y = (_matmul_shift_sum if _library_layer(None) else _col2im)(x, sub, J)
+    # out[s*q + r] = sum_j x[q - j] * flip(kernel)[r + s*j]: the matmul gives x[q] * flip(kernel)[r + s*j] for
+    # every tap j (in reverse order, as _shift_sum sums them) and phase r
+    if J * s > k:  # the matmul over the real taps only (TSSM's k5 layer 4.1 -> 3.2 s; 11 of 36 taps are zero)
+        wm = flip.transpose(2, 0, 1, 3).reshape(cin, k * k * cout)
+    else:  # the kernel rearranged so that the matmul writes the taps in the order summed (no copy of them)
+        wm = flip.reshape(J, s, J, s, cin, cout)[::-1, :, ::-1].transpose(4, 0, 2, 1, 3, 5)
+        wm = wm.reshape(cin, J * J * s * s * cout)
+    y = (_matmul_shift_sum if _library_layer(None) else _col2im)(x, wm, s, k)
     qh, qw = y.shape[1:3]
     y = y.reshape(n, qh, qw, s, s, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, qh * s, qw * s, cout)
     return y[:, : (h - 1) * s + k, : (w - 1) * s + k]
