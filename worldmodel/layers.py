@@ -228,7 +228,7 @@ def _shift_sum_bwd(res, g):
     shape, dtype = res[0], res[1].dtype
     _, h, w, J = shape[:4]
     taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + w] for a in range(J) for b in range(J)]
-    return (jnp.concatenate(taps, -1).reshape(shape).astype(dtype),)  # (concatenated, XLA fuses the slices in)
+    return (jnp.concatenate(taps, -1).reshape(shape).astype(dtype),)  # concatenated: see _col2im_bwd
 
 
 _shift_sum.defvjp(_shift_sum_fwd, _shift_sum_bwd)
@@ -271,8 +271,9 @@ def _col2im_bwd(s, k, res, g):
                 for u in range(k) for v in range(k)]
     else:  # as _shift_sum_bwd
         taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + wd] for a in range(J) for b in range(J)]
-    # (pixels, w's columns); concatenated, not stacked: XLA's CPU backend fused the slices into a concatenate but
-    # copied each out before a stack (RSSM decoder forward + backward 1.40, 1.46 -> 1.30, 1.23 s)
+    # (pixels, w's columns); concatenated, not stacked: XLA's CPU backend ran the stack (a concatenate along a new
+    # axis) ~4x slower (RSSM 13 -> 30 layer 121 -> 29 ms per update; decoder forward + backward 1.40, 1.46 ->
+    # 1.30, 1.23 s)
     t = jnp.concatenate(taps, -1).reshape(-1, w.shape[1]).astype(x.dtype)
     dx = jnp.dot(t, w.T, preferred_element_type=jnp.float32).reshape(x.shape)
     dw = jnp.dot(x.reshape(-1, cin).T, t, preferred_element_type=jnp.float32)
