@@ -247,13 +247,11 @@ def _matmul_shift_sum(x, w, s: int, k: int):
     return _shift_sum(z.reshape(n, h, wd, J, J, -1))
 
 
-# The same with the gradient written as two 2-D matmuls over the taps of the output gradient that w's columns
-# hold, stacked. Through _shift_sum's gradient, XLA's CPU backend also transposed the stacked taps for the
-# kernel's gradient (a third copy of a tensor J * J times the layer's output) and, for k5, the zero taps out
-# again. One matmul per tap (session 24) copied each tap twice, once per gradient, in thin matmuls; stacked, in
-# pieces of 10 frames: the RSSM decoder's forward + backward over 2,500 frames 1.62-1.97 s through _shift_sum's
-# gradient, 1.34-1.40 s this way; whole updates against per tap RSSM 2.96, 2.88 -> 2.84, 2.70 s, TSSM 6.48 ->
-# 6.20 s (2-core Zen 5, docs/benchmarks.md).
+# The same with the gradient written as two 2-D matmuls over the output gradient's taps (those w's columns hold)
+# in one matrix. Why (CPU): through _shift_sum's gradient XLA also transposed those taps for the kernel's gradient
+# and, for k5, cut the zero taps out again; one matmul per tap re-read the input once per tap in thin matmuls
+# (RSSM decoder forward + backward over 2,500 frames 1.62-1.97 s through _shift_sum's gradient, 1.34-1.40 s this
+# way; 2-core Zen 5, docs/benchmarks.md).
 _col2im = jax.custom_vjp(_matmul_shift_sum, nondiff_argnums=(2, 3))
 
 
@@ -266,9 +264,8 @@ def _col2im_bwd(s, k, res, g):
     n, h, wd, cin = x.shape
     J = -(-k // s)
     if J * s > k:  # real tap (u, v) is phase (u % s, v % s) of tap (u // s, v // s) (see _matmul_shift_sum)
-        c = g.shape[-1] // (s * s)
-        taps = [g[:, u // s: u // s + h, v // s: v // s + wd, c * (u % s * s + v % s): c * (u % s * s + v % s + 1)]
-                for u in range(k) for v in range(k)]
+        phases = g.reshape(g.shape[:3] + (s, s, -1))
+        taps = [phases[:, u // s: u // s + h, v // s: v // s + wd, u % s, v % s] for u in range(k) for v in range(k)]
     else:  # as _shift_sum_bwd
         taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + wd] for a in range(J) for b in range(J)]
     # (pixels, w's columns); concatenated, not stacked: XLA's CPU backend ran the stack (a concatenate along a new
