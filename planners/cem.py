@@ -13,6 +13,7 @@ pick is off the mask (the mask need not be convex), when the cheapest valid cand
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Literal
 
@@ -100,10 +101,11 @@ def _sample_mask_picks(key, mask, mean, std, n):
     return uv[idx] + jitter
 
 
-def cem(cost_fn: Callable, key, cfg: CEMConfig, mask=None, mean=None):
+def cem(cost_fn: Callable, key, cfg: CEMConfig, mask=None, mean=None, rank_elites: bool = False):
     """Plan (horizon, 4) minimising ``cost_fn(candidates (P, horizon, 4), key) -> (P,)``.
 
-    ``mask`` (H, W) is the current cloth mask (None: no pick constraint); ``mean`` an initial mean (warm start).
+    ``mask`` (H, W) is the current cloth mask (None: no pick constraint); ``mean`` an initial mean (warm start);
+    ``rank_elites``: on a CUDA GPU select the elites by rank (see :data:`RANK_MAX_ENVS`); the same elites.
     Returns (plan, info) with the final mean, std and the number of valid candidates per iteration.
     """
     shape = (cfg.horizon, 4)
@@ -128,7 +130,7 @@ def cem(cost_fn: Callable, key, cfg: CEMConfig, mask=None, mean=None):
         cost = cost_fn(cand, k3)
         valid = on_mask(mask, cand[:, 0, :2]) if constrained else jnp.ones(cfg.population, bool)
         valid = valid & jnp.isfinite(cost)
-        mean, std = refit(cand, cost, valid, cfg.elites, mean, std)
+        mean, std = refit(cand, cost, valid, cfg.elites, mean, std, rank_elites)
         i = jnp.argmin(jnp.where(valid, cost, jnp.inf))
         better = valid[i] & (cost[i] < best_cost)
         best = jnp.where(better, cand[i], best)
@@ -145,15 +147,40 @@ def cem(cost_fn: Callable, key, cfg: CEMConfig, mask=None, mean=None):
     return plan, {"mean": mean, "std": std, "valid": n_valid, "best_cost": best_cost}
 
 
-def refit(cand, cost, valid, elites: int, mean, std):
-    """Mean and (biased) std of the ``elites`` cheapest valid candidates; unchanged when none is valid."""
+def elites_by_top_k(score, k: int):
+    """(P,) bool: the k highest finite scores, ties to the lower index (``lax.top_k``'s order)."""
+    top, idx = jax.lax.top_k(score, k)
+    return jnp.zeros(score.shape, bool).at[idx].set(jnp.isfinite(top))
+
+
+def elites_by_rank(score, k: int):
+    """The same set as ``elites_by_top_k`` from each score's rank, counted against all others at once.
+
+    P² comparisons and one reduction: on a GPU one fused kernel, where top_k's sort of 5000 scores took ≈ 44 µs of
+    every CEM iteration (H200 profile); on a CPU the sort is the cheaper one (822 against 14 ms per 100 iterations
+    on a 2-core Zen 5).
+    """
+    i = jnp.arange(score.shape[0])
+    beats = (score[None, :] > score[:, None]) | ((score[None, :] == score[:, None]) & (i[None, :] < i[:, None]))
+    return (beats.sum(1) < k) & jnp.isfinite(score)
+
+
+# Envs planning at once up to which a planner selects elites by rank on a CUDA GPU: the rank form's work grows with
+# the envs, the batched sort's barely (one H200, 100 iterations of 5000: 1 env 2.6 ms by rank against 6.5 by top_k,
+# 40 envs 38.3 against 7.5; linear between the two, they cross at ≈ 5 envs). docs/benchmarks.md.
+RANK_MAX_ENVS = 4
+
+
+def refit(cand, cost, valid, elites: int, mean, std, rank_elites: bool = False):
+    """Mean and (biased) std of the ``elites`` cheapest valid candidates; unchanged when none is valid.
+    ``rank_elites``: selected by :func:`elites_by_rank` on a CUDA GPU, else by :func:`elites_by_top_k`."""
     score = jnp.where(valid, -cost, -jnp.inf)
-    top, idx = jax.lax.top_k(score, elites)
-    w = jnp.isfinite(top).astype(cand.dtype)  # an elite slot filled by an invalid candidate counts for nothing
+    by_rank, by_top_k = (functools.partial(f, k=elites) for f in (elites_by_rank, elites_by_top_k))
+    w = jax.lax.platform_dependent(score, cuda=by_rank, default=by_top_k) if rank_elites else by_top_k(score)
+    w = w.astype(cand.dtype)
     n = w.sum()
-    x = cand[idx]
     wx = w[:, None, None]
-    new_mean = (wx * x).sum(0) / jnp.maximum(n, 1.0)
-    new_std = jnp.sqrt((wx * (x - new_mean) ** 2).sum(0) / jnp.maximum(n, 1.0))
+    new_mean = (wx * cand).sum(0) / jnp.maximum(n, 1.0)
+    new_std = jnp.sqrt((wx * (cand - new_mean) ** 2).sum(0) / jnp.maximum(n, 1.0))
     ok = n > 0
     return jnp.where(ok, new_mean, mean), jnp.where(ok, new_std, std)

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from planners.cem import CEMConfig, cem
+from planners.cem import RANK_MAX_ENVS, CEMConfig, cem
 from worldmodel import data as wdata
 from worldmodel.checkpoint import CheckpointError, load_model
 from worldmodel.layers import cast_to_compute_dtype
@@ -89,6 +89,7 @@ class WorldModelPlanner:
             model, rollout = nnx.merge(graphdef, params[0]), nnx.merge(rollout_def, params[1])
             if means is None:
                 means = jnp.zeros((images.shape[0], cfg.horizon, 4))
+            rank_elites = images.shape[0] <= RANK_MAX_ENVS  # static: the envs planning at once
 
             def one(img, act, first, mask, key, mean):
                 _, ctx = model.observe(img[None], act[None], first[None])
@@ -97,7 +98,7 @@ class WorldModelPlanner:
                     states = rollout.imagine(ctx, cand, k if cfg.sample_imagination else None)
                     return -rollout.reward(states).sum(-1)
 
-                best, info = cem(cost, key, cfg, mask, mean)
+                best, info = cem(cost, key, cfg, mask, mean, rank_elites)
                 nxt = model.imagine(ctx, best[None])
                 return best, model.decode(jax.tree.map(lambda x: x[:, :1], nxt))[0, 0], info["valid"], \
                     model.reward(nxt)[0, 0]

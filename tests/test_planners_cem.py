@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from clothwm.config import ConfigError
-from planners.cem import CEMConfig, cem, nearest_cloth_pixel, on_mask, pick_pixels, refit
+from planners.cem import (CEMConfig, cem, elites_by_rank, elites_by_top_k, nearest_cloth_pixel, on_mask,
+                          pick_pixels, refit)
 
 TARGET = jnp.array([-0.6, 0.6, 0.3, -0.4])  # pick off _mask()'s cloth
 
@@ -62,6 +63,29 @@ def test_refit_takes_the_cheapest_valid_ties_by_index(n_valid):
     want = (elite.mean(0), elite.std(0)) if n_valid else (mean0, std0)
     np.testing.assert_allclose(mean, want[0], atol=1e-6)
     np.testing.assert_allclose(std, want[1], atol=1e-6)
+
+
+@pytest.mark.parametrize("select", [elites_by_top_k, elites_by_rank])
+@pytest.mark.parametrize("n_valid", [0, 3, 40, 200])
+def test_both_elite_selections_take_the_stable_argsorts_first(select, n_valid):
+    """Ties (integer scores) go to the lower index and -inf (invalid) never counts, in both ways of selecting."""
+    rng = np.random.default_rng(n_valid)
+    score = rng.integers(0, 6, 200).astype(np.float32)
+    score[rng.permutation(200)[n_valid:]] = -np.inf
+    want = np.zeros(200, bool)
+    want[np.argsort(-score, kind="stable")[: min(20, n_valid)]] = True
+    np.testing.assert_array_equal(jax.jit(select, static_argnums=1)(score, 20), want)
+
+
+def test_refit_selects_elites_by_rank_on_a_cuda_gpu_only_when_asked():
+    """With rank_elites the sort behind top_k is left out of the CUDA program (see elites_by_rank) and kept in
+    the CPU one; without it both programs sort."""
+    args = (np.zeros((50, 1, 4), np.float32), np.zeros(50, np.float32), np.ones(50, bool), 5,
+            np.zeros((1, 4), np.float32), np.ones((1, 4), np.float32))
+    for rank in (True, False):
+        traced = jax.jit(refit, static_argnums=(3, 6)).trace(*args, rank)
+        assert ("top_k" in traced.lower(lowering_platforms=("cuda",)).as_text()) is not rank
+        assert "top_k" in traced.lower(lowering_platforms=("cpu",)).as_text()
 
 
 def _mask():

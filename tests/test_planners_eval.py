@@ -13,7 +13,7 @@ import pytest
 from clothwm.config import ConfigError
 from planners import cli
 from planners.agents import make_agent
-from planners.cem import CEMConfig, on_mask
+from planners.cem import RANK_MAX_ENVS, CEMConfig, on_mask
 from planners.config import load_config as eval_config
 from planners.evaluate import evaluate, observation
 from planners.mpc import History, PlannerError, WorldModelPlanner
@@ -61,6 +61,16 @@ def test_tssm_planner_takes_the_kernels_on_a_cuda_gpu_only():
     for kernel in ("add_norm", "context_attention"):
         assert f'name = "{kernel}"' in cuda
     assert "triton" not in traced.lower().as_text()
+
+
+def test_planner_selects_elites_by_rank_on_a_cuda_gpu_for_few_envs_only():
+    """Up to RANK_MAX_ENVS envs the CUDA plan has no top_k sort (planners.cem.elites_by_rank); beyond, it does."""
+    cfg = load_config(ROOT / "configs" / "worldmodel" / "rssm-tiny.yaml")
+    planner = WorldModelPlanner(build_model(cfg.model), cfg, SMALL_CEM, window=5)
+    for envs in (1, RANK_MAX_ENVS + 1):
+        traced = planner._plan.trace(planner._params, *_history_inputs(planner, n_envs=envs),
+                                     jax.random.split(jax.random.key(0), envs), None)
+        assert ("top_k" in traced.lower(lowering_platforms=("cuda",)).as_text()) is (envs > RANK_MAX_ENVS)
 
 
 @pytest.mark.parametrize("kind", ["rssm", "tssm"])
