@@ -147,22 +147,19 @@ def cem(cost_fn: Callable, key, cfg: CEMConfig, mask=None, mean=None, rank_elite
     return plan, {"mean": mean, "std": std, "valid": n_valid, "best_cost": best_cost}
 
 
-def elites_by_top_k(score, k: int):
-    """(P,) bool: the k highest finite scores, ties to the lower index (``lax.top_k``'s order)."""
-    top, idx = jax.lax.top_k(score, k)
-    return jnp.zeros(score.shape, bool).at[idx].set(jnp.isfinite(top))
+def top_k_by_rank(score, k: int):
+    """``lax.top_k(score, k)`` from each score's rank, counted against all others at once: the same values and
+    indices (ties to the lower index), without a sort.
 
-
-def elites_by_rank(score, k: int):
-    """The same set as ``elites_by_top_k`` from each score's rank, counted against all others at once.
-
-    P² comparisons and one reduction: on a GPU one fused kernel, where top_k's sort of 5000 scores took ≈ 44 µs of
+    P² comparisons and two reductions: on a GPU fused kernels, where top_k's sort of 5000 scores took ≈ 44 µs of
     every CEM iteration (H200 profile); on a CPU the sort is the cheaper one (822 against 14 ms per 100 iterations
     on a 2-core Zen 5).
     """
     i = jnp.arange(score.shape[0])
     beats = (score[None, :] > score[:, None]) | ((score[None, :] == score[:, None]) & (i[None, :] < i[:, None]))
-    return (beats.sum(1) < k) & jnp.isfinite(score)
+    rank = beats.sum(1)  # a permutation of 0..P-1: the position in top_k's order
+    idx = jnp.where(rank[None, :] == jnp.arange(k)[:, None], i[None, :], 0).sum(1)
+    return score[idx], idx
 
 
 # Envs planning at once up to which a planner selects elites by rank on a CUDA GPU: the rank form's work grows with
@@ -173,14 +170,16 @@ RANK_MAX_ENVS = 4
 
 def refit(cand, cost, valid, elites: int, mean, std, rank_elites: bool = False):
     """Mean and (biased) std of the ``elites`` cheapest valid candidates; unchanged when none is valid.
-    ``rank_elites``: selected by :func:`elites_by_rank` on a CUDA GPU, else by :func:`elites_by_top_k`."""
+    ``rank_elites``: found by :func:`top_k_by_rank` on a CUDA GPU, else by ``lax.top_k``."""
     score = jnp.where(valid, -cost, -jnp.inf)
-    by_rank, by_top_k = (functools.partial(f, k=elites) for f in (elites_by_rank, elites_by_top_k))
-    w = jax.lax.platform_dependent(score, cuda=by_rank, default=by_top_k) if rank_elites else by_top_k(score)
-    w = w.astype(cand.dtype)
+    top_k = lambda s: tuple(jax.lax.top_k(s, elites))  # noqa: E731 (a list; platform_dependent needs one type)
+    by_rank = functools.partial(top_k_by_rank, k=elites)
+    top, idx = jax.lax.platform_dependent(score, cuda=by_rank, default=top_k) if rank_elites else top_k(score)
+    w = jnp.isfinite(top).astype(cand.dtype)  # an elite slot filled by an invalid candidate counts for nothing
     n = w.sum()
+    x = cand[idx]
     wx = w[:, None, None]
-    new_mean = (wx * cand).sum(0) / jnp.maximum(n, 1.0)
-    new_std = jnp.sqrt((wx * (cand - new_mean) ** 2).sum(0) / jnp.maximum(n, 1.0))
+    new_mean = (wx * x).sum(0) / jnp.maximum(n, 1.0)
+    new_std = jnp.sqrt((wx * (x - new_mean) ** 2).sum(0) / jnp.maximum(n, 1.0))
     ok = n > 0
     return jnp.where(ok, new_mean, mean), jnp.where(ok, new_std, std)

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from clothwm.config import ConfigError
-from planners.cem import (CEMConfig, cem, elites_by_rank, elites_by_top_k, nearest_cloth_pixel, on_mask,
-                          pick_pixels, refit)
+from planners.cem import CEMConfig, cem, nearest_cloth_pixel, on_mask, pick_pixels, refit, top_k_by_rank
 
 TARGET = jnp.array([-0.6, 0.6, 0.3, -0.4])  # pick off _mask()'s cloth
 
@@ -65,20 +64,22 @@ def test_refit_takes_the_cheapest_valid_ties_by_index(n_valid):
     np.testing.assert_allclose(std, want[1], atol=1e-6)
 
 
-@pytest.mark.parametrize("select", [elites_by_top_k, elites_by_rank])
 @pytest.mark.parametrize("n_valid", [0, 3, 40, 200])
-def test_both_elite_selections_take_the_stable_argsorts_first(select, n_valid):
-    """Ties (integer scores) go to the lower index and -inf (invalid) never counts, in both ways of selecting."""
+def test_top_k_by_rank_is_top_k(n_valid):
+    """The same values and indices as lax.top_k, which are the stable argsort's first: ties (integer scores) to
+    the lower index, -inf (invalid) last."""
     rng = np.random.default_rng(n_valid)
     score = rng.integers(0, 6, 200).astype(np.float32)
     score[rng.permutation(200)[n_valid:]] = -np.inf
-    want = np.zeros(200, bool)
-    want[np.argsort(-score, kind="stable")[: min(20, n_valid)]] = True
-    np.testing.assert_array_equal(jax.jit(select, static_argnums=1)(score, 20), want)
+    top, idx = jax.jit(top_k_by_rank, static_argnums=1)(score, 20)
+    want_top, want_idx = jax.lax.top_k(score, 20)
+    np.testing.assert_array_equal(idx, want_idx)
+    np.testing.assert_array_equal(idx, np.argsort(-score, kind="stable")[:20])
+    np.testing.assert_array_equal(top, want_top)
 
 
 def test_refit_selects_elites_by_rank_on_a_cuda_gpu_only_when_asked():
-    """With rank_elites the sort behind top_k is left out of the CUDA program (see elites_by_rank) and kept in
+    """With rank_elites the sort behind top_k is left out of the CUDA program (see top_k_by_rank) and kept in
     the CPU one; without it both programs sort."""
     args = (np.zeros((50, 1, 4), np.float32), np.zeros(50, np.float32), np.ones(50, bool), 5,
             np.zeros((1, 4), np.float32), np.ones((1, 4), np.float32))

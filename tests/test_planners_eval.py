@@ -64,7 +64,7 @@ def test_tssm_planner_takes_the_kernels_on_a_cuda_gpu_only():
 
 
 def test_planner_selects_elites_by_rank_on_a_cuda_gpu_for_few_envs_only():
-    """Up to RANK_MAX_ENVS envs the CUDA plan has no top_k sort (planners.cem.elites_by_rank); beyond, it does."""
+    """Up to RANK_MAX_ENVS envs the CUDA plan has no top_k sort (planners.cem.top_k_by_rank); beyond, it does."""
     cfg = load_config(ROOT / "configs" / "worldmodel" / "rssm-tiny.yaml")
     planner = WorldModelPlanner(build_model(cfg.model), cfg, SMALL_CEM, window=5)
     for envs in (1, RANK_MAX_ENVS + 1):
