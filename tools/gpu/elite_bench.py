@@ -13,7 +13,7 @@ sys.path.insert(0, ".")
 from planners.cem import refit  # noqa: E402
 
 P, K, ITERS = 5000, 500, 100
-for envs in (1, 40):
+for envs in (1, 2, 4, 8, 40):
     for rank in (False, True):
         def run(key):
             def body(carry, k):
