@@ -163,8 +163,8 @@ def top_k_by_rank(score, k: int):
 
 
 # Envs planning at once up to which a planner selects elites by rank on a CUDA GPU: the rank form's work grows with
-# the envs, the batched sort's barely (one H200, 100 iterations of 5000: 1 env 2.6 ms by rank against 6.5 by top_k,
-# 40 envs 38.3 against 7.5; linear between the two, they cross at ≈ 5 envs). docs/benchmarks.md.
+# the envs, the batched sort's barely (one H200, refit in 100 iterations of 5000, ms by rank against by top_k:
+# 1 env 3.3 / 6.6, 4 envs 6.1 / 6.9, 8 envs 17.0 / 7.1, 40 envs 41.5 / 7.5; tools/gpu/elite_bench.py).
 RANK_MAX_ENVS = 4
 
 
