@@ -152,8 +152,7 @@ def top_k_by_rank(score, k: int):
     indices (ties to the lower index), without a sort.
 
     P² comparisons and two reductions: on a GPU fused kernels, where top_k's sort of 5000 scores took ≈ 44 µs of
-    every CEM iteration (H200 profile); on a CPU the sort is the cheaper one (822 against 14 ms per 100 iterations
-    on a 2-core Zen 5).
+    every CEM iteration (H200 profile); on a CPU the sort is far cheaper (≈ 58× on a 2-core Zen 5).
     """
     i = jnp.arange(score.shape[0])
     beats = (score[None, :] > score[:, None]) | ((score[None, :] == score[:, None]) & (i[None, :] < i[:, None]))
@@ -172,7 +171,8 @@ def refit(cand, cost, valid, elites: int, mean, std, rank_elites: bool = False):
     """Mean and (biased) std of the ``elites`` cheapest valid candidates; unchanged when none is valid.
     ``rank_elites``: found by :func:`top_k_by_rank` on a CUDA GPU, else by ``lax.top_k``."""
     score = jnp.where(valid, -cost, -jnp.inf)
-    top_k = lambda s: tuple(jax.lax.top_k(s, elites))  # noqa: E731 (a list; platform_dependent needs one type)
+    # as a tuple: lax.top_k returns a list, and platform_dependent's branches must return the same types
+    top_k = lambda s: tuple(jax.lax.top_k(s, elites))  # noqa: E731
     by_rank = functools.partial(top_k_by_rank, k=elites)
     top, idx = jax.lax.platform_dependent(score, cuda=by_rank, default=top_k) if rank_elites else top_k(score)
     w = jnp.isfinite(top).astype(cand.dtype)  # an elite slot filled by an invalid candidate counts for nothing
