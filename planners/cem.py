@@ -13,7 +13,6 @@ pick is off the mask (the mask need not be convex), when the cheapest valid cand
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Callable
 from typing import Literal
 
@@ -171,10 +170,14 @@ def refit(cand, cost, valid, elites: int, mean, std, rank_elites: bool = False):
     """Mean and (biased) std of the ``elites`` cheapest valid candidates; unchanged when none is valid.
     ``rank_elites``: found by :func:`top_k_by_rank` on a CUDA GPU, else by ``lax.top_k``."""
     score = jnp.where(valid, -cost, -jnp.inf)
-    # as a tuple: lax.top_k returns a list, and platform_dependent's branches must return the same types
-    top_k = lambda s: tuple(jax.lax.top_k(s, elites))  # noqa: E731
-    by_rank = functools.partial(top_k_by_rank, k=elites)
-    top, idx = jax.lax.platform_dependent(score, cuda=by_rank, default=top_k) if rank_elites else top_k(score)
+
+    def top_k(s):  # a tuple: lax.top_k returns a list, and platform_dependent's branches must return one type
+        return tuple(jax.lax.top_k(s, elites))
+
+    if rank_elites:
+        top, idx = jax.lax.platform_dependent(score, cuda=lambda s: top_k_by_rank(s, elites), default=top_k)
+    else:
+        top, idx = top_k(score)
     w = jnp.isfinite(top).astype(cand.dtype)  # an elite slot filled by an invalid candidate counts for nothing
     n = w.sum()
     x = cand[idx]

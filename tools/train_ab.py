@@ -77,7 +77,8 @@ def main(argv=None):
         for i in range(2):  # trace and compile with this variant's constants; the second call's state (the
             own, m = sampled(own, dev, step_key(0, i))  # step's own output) may trace once more
             jax.block_until_ready(m)
-        runs[name] = [sampled, own, [], float(m["loss"]), sampled._cache_size()]
+        runs[name] = {"step": sampled, "state": own, "times": [], "loss": float(m["loss"]),
+                      "traces": sampled._cache_size()}
     for key, value in defaults.items():
         setattr(layers, key, value)
     names = list(variants)
@@ -85,18 +86,18 @@ def main(argv=None):
         for name in names if r % 2 == 0 else names[::-1]:
             run = runs[name]
             t0 = time.perf_counter()
-            run[1], m = run[0](run[1], dev, step_key(0, r + 2))
+            run["state"], m = run["step"](run["state"], dev, step_key(0, r + 2))
             jax.block_until_ready(m)
-            run[2].append(time.perf_counter() - t0)
+            run["times"].append(time.perf_counter() - t0)
     for name in names:  # a program traced again in the timed rounds would hold another variant's constants
-        if runs[name][0]._cache_size() != runs[name][4]:
+        if runs[name]["step"]._cache_size() != runs[name]["traces"]:
             raise SystemExit(f"variant {name!r} was traced again while timed: its timings are not its own")
-    first = runs[names[0]][2]
+    first = runs[names[0]]["times"]
     for name in names:
-        ts = runs[name][2]
+        ts = runs[name]["times"]
         print(json.dumps({"bench": "train_ab", "model": args.model, "variant": name, "constants": variants[name],
                           "s_median": statistics.median(ts), "s_min": min(ts), "s_all": ts,
-                          "first_loss": runs[name][3],
+                          "first_loss": runs[name]["loss"],
                           "ratio_to_first_median": statistics.median(t / f for t, f in zip(ts, first)),
                           "device": jax.devices()[0].device_kind}))
 

@@ -224,11 +224,15 @@ def _shift_sum_fwd(z):
     return _shift_sum(z), (z.shape, jnp.zeros((), z.dtype))  # (a dtype is no valid residual; a scalar of it is)
 
 
+def _window_taps(g, J: int, h: int, w: int) -> list:
+    """The h x w windows of g that _shift_sum's J x J taps were added into, in the order summed."""
+    return [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + w] for a in range(J) for b in range(J)]
+
+
 def _shift_sum_bwd(res, g):
     shape, dtype = res[0], res[1].dtype
     _, h, w, J = shape[:4]
-    taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + w] for a in range(J) for b in range(J)]
-    return (jnp.concatenate(taps, -1).reshape(shape).astype(dtype),)  # concatenated: see _col2im_bwd
+    return (jnp.concatenate(_window_taps(g, J, h, w), -1).reshape(shape).astype(dtype),)  # see _col2im_bwd
 
 
 _shift_sum.defvjp(_shift_sum_fwd, _shift_sum_bwd)
@@ -266,8 +270,8 @@ def _col2im_bwd(s, k, res, g):
     if J * s > k:  # real tap (u, v) is phase (u % s, v % s) of tap (u // s, v // s) (see _matmul_shift_sum)
         phases = g.reshape(g.shape[:3] + (s, s, -1))
         taps = [phases[:, u // s: u // s + h, v // s: v // s + wd, u % s, v % s] for u in range(k) for v in range(k)]
-    else:  # as _shift_sum_bwd
-        taps = [g[:, J - 1 - a: J - 1 - a + h, J - 1 - b: J - 1 - b + wd] for a in range(J) for b in range(J)]
+    else:
+        taps = _window_taps(g, J, h, wd)
     # (pixels, w's columns); concatenated, not stacked: XLA's CPU backend ran the stack (a concatenate along a new
     # axis) ~4x slower (RSSM 13 -> 30 layer 121 -> 29 ms per update; decoder forward + backward 1.40, 1.46 ->
     # 1.30, 1.23 s)
