@@ -82,8 +82,8 @@ def test_checkpoint_refuses_nan(tmp_path):
     cfg = _cfg("rssm-tiny")
     _, _, state = init_state(cfg)
     tree = jax.tree.map(lambda x: x, state.as_dict())
-    tree["params"]["reward_head"]["layers"][0]["bias"].value = jnp.full_like(
-        tree["params"]["reward_head"]["layers"][0]["bias"].value, jnp.nan)
+    bias = tree["params"]["reward_head"]["layers"][0]["bias"]
+    bias.set_value(jnp.full_like(bias.get_value(), jnp.nan))
     with pytest.raises(ckpt.CheckpointError, match="NaN"):
         ckpt.save(ckpt.manager(tmp_path), 1, tree, cfg)
 

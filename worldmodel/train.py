@@ -109,7 +109,7 @@ def _make_step(graphdef, tx, cfg: WorldModelConfig, mesh):
             return world_model_loss(model, batch, k_loss, state.step, cfg.model, cfg.loss)
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        gnorm = optax.global_norm(grads)
+        gnorm = optax.tree.norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
