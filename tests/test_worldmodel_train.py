@@ -83,7 +83,7 @@ def test_checkpoint_refuses_nan(tmp_path):
     _, _, state = init_state(cfg)
     tree = jax.tree.map(lambda x: x, state.as_dict())
     bias = tree["params"]["reward_head"]["layers"][0]["bias"]
-    bias.set_value(jnp.full_like(bias.get_value(), jnp.nan))
+    bias[...] = jnp.full_like(bias[...], jnp.nan)
     with pytest.raises(ckpt.CheckpointError, match="NaN"):
         ckpt.save(ckpt.manager(tmp_path), 1, tree, cfg)
 
